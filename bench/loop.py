@@ -97,7 +97,7 @@ class HcipyLoop:
         b = system.wfs.binning
         m = power.shaped.shape[0] // b
         image = np.asarray(power.shaped).reshape(m, b, m, b).sum(axis=(1, 3))
-        image *= system.wfs.photons_per_frame / max(image.sum(), 1e-30) * (image.sum() / image.sum())
+        image *= system.wfs.photons_per_frame / max(image.sum(), 1e-30)  # the same photon budget as ours
         slopes = system.wfs.slopes_from_image(system.wfs.add_noise(image, self.rng))
         r = system.cm @ (slopes - system.calibration.s_ref).astype(np.float32)
         self.command = cfg.controller.leak * self.command - cfg.controller.gain * r

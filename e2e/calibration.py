@@ -23,6 +23,7 @@ import json
 import logging
 import os
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +77,7 @@ class Calibration:
     s_ref: np.ndarray  # (n_slopes,) reference slopes
     key: str
 
-    @property
+    @cached_property
     def cm_full(self) -> np.ndarray:
         """CM_full (m, n_slopes): slopes -> volts with every calibrated mode, M2C pinv(IM)."""
         return self.m2c @ self.reconstructor

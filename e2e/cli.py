@@ -59,8 +59,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("pwfc: interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:  # input errors raised by the pipelines package (ValueError subclasses)
-        if type(exc).__name__ == "PipelineInputError":
+    except Exception as exc:
+        from pipelines.errors import PipelineInputError  # the pipelines' own input errors
+
+        if isinstance(exc, PipelineInputError):
             print(f"pwfc: error: {exc}", file=sys.stderr)
             return 2
         raise

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 from .config import load_config
@@ -132,9 +133,9 @@ def cmd_run(args) -> int:
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers {args.workers} must be at least 1.")
     out = prepare_out_dir(args.out or Path("runs") / Path(args.config).stem)
-    t0 = __import__("time").perf_counter()
+    t0 = time.perf_counter()
     manifest = run_campaign(campaign, out, args.workers, args.scheduler, args.resume, CampaignBars)
-    wall = __import__("time").perf_counter() - t0
+    wall = time.perf_counter() - t0
     failed = [n for n, d in manifest["datasets"].items() if d["status"] != "complete"]
     print(f"{len(manifest['datasets']) - len(failed)} of {len(manifest['datasets'])} datasets complete in "
           f"{wall:.0f} s. Wrote {out}/summary.csv, the figures and manifest.json.")

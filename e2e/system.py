@@ -4,6 +4,7 @@ from __future__ import annotations
 import hashlib
 import logging
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import hcipy
@@ -42,8 +43,9 @@ class AOSystem:
         w = self.aperture[self.support]
         return w / w.sum()
 
-    @property
+    @cached_property
     def cm_full(self) -> np.ndarray:
+        """CM_full in float32, computed once."""
         return self.calibration.cm_full.astype(np.float32)
 
 

@@ -8,8 +8,12 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .errors import PipelineInputError
+
+if TYPE_CHECKING:  # annotations only
+    from . import contrast, process
 
 # The processing modules (VIP, scipy.stats) are imported by the handlers only, so that `pwfc`
 # answers quickly, e.g. when it only has a bad config to reject.

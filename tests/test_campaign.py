@@ -5,11 +5,9 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
-from conftest import TINY
 from e2e.config import ConfigError
 from e2e.config.campaign import load_campaign
 

@@ -5,11 +5,10 @@ from scipy.signal import welch
 
 from conftest import tiny_dict
 from e2e.config import config_from_dict
-from e2e.control import LeakyIntegrator, integrator_rejection
+from e2e.control import integrator_rejection
 from e2e.errors import LoopDivergedError
 from e2e.simulate import make_loop, simulate
 from e2e.system import build_system
-from e2e.telemetry import Telemetry
 
 
 def linear_dm_config(delay, gain=0.4, leak=0.99, seconds=4.2, **extra):

@@ -3,7 +3,6 @@ import numpy as np
 import pytest
 import hcipy
 
-from e2e import fft
 from e2e._kernels import (add_power, add_power_binned, add_power_binned_numpy, add_power_numpy, cubic_shift_add,
                           multiply_rows, product3, transpose_columns, transpose_columns_numpy)
 from e2e.atmosphere import cubic_weights
