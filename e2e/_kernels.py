@@ -8,44 +8,30 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-TILE = 32
-
 
 @njit(cache=True, fastmath=True)
 def pupil_field(amplitude, opd, wavenumber, ramp, out):  # pragma: no cover - numba
-    """out = amplitude * ramp * exp(i k opd) in complex64 (the pupil field, with the FFT ramp)."""
+    """out = amplitude * ramp * exp(i k opd) in complex64 (the pupil field, with the FFT ramp);
+    the phase in float32 (its rounding, 1e-7 rad per rad, is below the complex64 field's)."""
     n0, n1 = opd.shape
+    k = np.float32(wavenumber)
     for i in range(n0):
         for j in range(n1):
-            phase = wavenumber * opd[i, j]
-            out[i, j] = amplitude[i, j] * ramp[i, j] * (np.cos(phase) + 1j * np.sin(phase))
+            phase = k * opd[i, j]
+            out[i, j] = amplitude[i, j] * ramp[i, j] * (np.cos(phase) + np.complex64(1j) * np.sin(phase))
 
 
 @njit(cache=True, fastmath=True)
-def product3(focal, focal_factor, x_factor, out):  # pragma: no cover - numba
-    """out[r, c] = focal[r, c] * focal_factor[r, c] * x_factor[c]  (one x-pass input)."""
-    n0, n1 = focal.shape
-    for r in range(n0):
-        for c in range(n1):
-            out[r, c] = focal[r, c] * focal_factor[r, c] * x_factor[c]
-
-
-@njit(cache=True, fastmath=True)
-def transpose_columns(x, columns, out):  # pragma: no cover - numba
-    """out[i, r] = x[r, columns[i]]  (tiled transpose of the kept output columns)."""
-    ncols, n = out.shape
-    for rb in range(0, n, TILE):
-        re = min(rb + TILE, n)
-        for cb in range(0, ncols, TILE):
-            ce = min(cb + TILE, ncols)
-            for r in range(rb, re):
-                for i in range(cb, ce):
-                    out[i, r] = x[r, columns[i]]
+def apply_mask(x, mask):  # pragma: no cover - numba
+    """x *= mask, in place (a real mask on a complex array)."""
+    for r in range(x.shape[0]):
+        for c in range(x.shape[1]):
+            x[r, c] = x[r, c] * mask[r, c]
 
 
 @njit(cache=True, fastmath=True)
 def multiply_rows(x, factor, out):  # pragma: no cover - numba
-    """out[i, r] = x[i, r] * factor[r]  (one y-pass input)."""
+    """out[i, r] = x[i, r] * factor[r]: each row times the vector ``factor`` (a pass's input)."""
     ncols, n = out.shape
     for i in range(ncols):
         for r in range(n):
@@ -53,31 +39,35 @@ def multiply_rows(x, factor, out):  # pragma: no cover - numba
 
 
 @njit(cache=True, fastmath=True)
-def add_power(y, rows, acc):  # pragma: no cover - numba
-    """acc[i, k] += |y[i, rows[k]]|^2  (one step's intensity on the kept rows)."""
-    ncols = y.shape[0]
-    for i in range(ncols):
-        line = y[i]
-        for k in range(rows.size):
-            z = line[rows[k]]
-            acc[i, k] += z.real * z.real + z.imag * z.imag
-
-
-@njit(cache=True, fastmath=True)
-def add_power_binned(y, rows, binning, acc):  # pragma: no cover - numba
-    """acc[i // b, k // b] += |y[i, rows[k]]|^2: one step's intensity on the kept rows (k) and
-    columns (i), binned b x b (acc is indexed (column bin, row bin))."""
-    ncols = y.shape[0]
-    nrows_b = rows.size // binning
-    for i in range(ncols):
+def add_power_runs(y, starts, length, binning, acc):  # pragma: no cover - numba
+    """acc[i // b, (k * length + j) // b] += |y[i, starts[k] + j]|^2: one step's intensity on the
+    column runs of y, binned b x b (b = 1: not binned); ``length`` is a multiple of b. ``y`` is
+    the complex64 array viewed as float32 pairs (re, im), (rows, 2 n), so the sums vectorise."""
+    nrows = y.shape[0]
+    per_run = length // binning
+    for i in range(nrows):
         line = y[i]
         target = acc[i // binning]
-        for kb in range(nrows_b):
-            total = 0.0
-            for d in range(binning):
-                z = line[rows[kb * binning + d]]
-                total += z.real * z.real + z.imag * z.imag
-            target[kb] += total
+        for k in range(starts.size):
+            s = 2 * starts[k]
+            o = k * per_run
+            if binning == 1:
+                for j in range(per_run):
+                    a = s + 2 * j
+                    target[o + j] += line[a] * line[a] + line[a + 1] * line[a + 1]
+            elif binning == 2:
+                for j in range(per_run):
+                    a = s + 4 * j
+                    target[o + j] += (line[a] * line[a] + line[a + 1] * line[a + 1]
+                                      + line[a + 2] * line[a + 2] + line[a + 3] * line[a + 3])
+            else:
+                w = 2 * binning
+                for j in range(per_run):
+                    a = s + w * j
+                    total = np.float32(0.0)
+                    for d in range(w):
+                        total += line[a + d] * line[a + d]
+                    target[o + j] += total
 
 
 @njit(cache=True, fastmath=True)
@@ -102,15 +92,12 @@ def cubic_shift_add(screen, row0, col0, wy, wx, weight, out):  # pragma: no cove
 
 
 # -- references -------------------------------------------------------------------------------
-def transpose_columns_numpy(x, columns):
-    return np.ascontiguousarray(x[:, columns].T)
+def runs_index(starts, length):
+    return (np.asarray(starts)[:, None] + np.arange(length)[None, :]).ravel()
 
 
-def add_power_numpy(y, rows):
-    return np.abs(y[:, rows]) ** 2
-
-
-def add_power_binned_numpy(y, rows, binning):
-    p = add_power_numpy(y, rows)  # (columns, rows)
+def add_power_runs_numpy(y, starts, length, binning):
+    """The reference of add_power_runs, for the complex array y."""
+    p = np.abs(y[:, runs_index(starts, length)]) ** 2  # (rows, kept columns)
     m0, m1 = p.shape[0] // binning, p.shape[1] // binning
     return p.reshape(m0, binning, m1, binning).sum(axis=(1, 3))

@@ -40,7 +40,7 @@ class FFT:
 
     def __call__(self) -> np.ndarray:
         if self.fftw:
-            self._plan()
+            self._plan.execute()  # on the planned buffers, without pyfftw's per-call checks
         else:
             self.target[...] = scipy.fft.fftn(self.source, axes=self.axes, workers=self.threads)
         return self.target

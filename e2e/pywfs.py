@@ -28,8 +28,7 @@ import numpy as np
 import hcipy
 
 from . import fft
-from ._kernels import (add_power, add_power_binned, multiply_rows, product3, pupil_field,
-                       transpose_columns)
+from ._kernels import add_power_runs, apply_mask, multiply_rows, pupil_field
 from .config.system import WFSConfig
 
 H_BAND_PHOTONS_PER_S_M2 = 1.18e-9 * 0.29 * 1.63e-6 / (6.62607015e-34 * 2.99792458e8)
@@ -49,6 +48,21 @@ def fft_size(minimum: float, output_pixels: int) -> int:
         if m == 1 and n % 2 == 0:
             return n
         n += 1
+
+
+def _zeros(shape) -> np.ndarray:
+    buffer = fft.empty(shape)
+    buffer[...] = 0
+    return buffer
+
+
+def _runs(keep: np.ndarray) -> tuple[np.ndarray, int]:
+    """``keep`` as runs of consecutive indices of one length: (starts, length)."""
+    breaks = np.flatnonzero(np.diff(keep) != 1) + 1
+    runs = np.split(keep, breaks)
+    if len({len(r) for r in runs}) != 1:
+        raise ValueError("the kept rows and columns must be runs of one length (the pupil images)")
+    return np.array([r[0] for r in runs], dtype=np.int64), len(runs[0])
 
 
 def _average_abs(coords: np.ndarray, pixel: float, supersampling: int = 4) -> np.ndarray:
@@ -118,9 +132,10 @@ class FastModulatedPyramid:
     def _build_masks(self) -> None:
         """Precompute the separable factors of the focal-plane masks.
 
-        The pyramid phase -slope (|u_x + m_x| + |u_y + m_y|) of step j is a product of an x factor
-        and a y factor, so the second transform is done axis by axis: one x-pass per distinct
-        m_x (7 for 12 steps), then one y-pass per step on the output columns that are kept.
+        The pyramid phase -slope (|u_x + m_x| + |u_y + m_y|) of step j is a product of a y factor
+        and an x factor, so the second transform is done axis by axis: a first pass along u_y per
+        distinct m_y (7 for 12 steps), then a second pass along u_x per step on the output rows
+        that are kept.
         """
         n, lam = self.n_fft, self.wavelength_m
         c = (n - 1) / 2
@@ -132,78 +147,95 @@ class FastModulatedPyramid:
         ramp_in = np.exp(2j * np.pi * c * p / n)  # input pre-ramp of the first FFT
         self._ramp_in = (ramp_in[:, None] * ramp_in[None, :]).astype(np.complex64)
         self._pad = pad
-        # post-ramp of the first FFT x pre-ramp of the second, and the circular spatial filter
+        # the post-ramp of the first FFT x the pre-ramp of the second, ramp(u_x) ramp(u_y), is
+        # separable: its factors go into the pass factors below, and the circular spatial filter
+        # is applied once to the focal field
         ramp_f = np.exp(4j * np.pi * c * k / n)
         radius = self.num_airy * lam / self.diameter_m
-        spatial_filter = (u[:, None] ** 2 + u[None, :] ** 2) <= radius ** 2
-        self._focal_factor = (spatial_filter * ramp_f[:, None] * ramp_f[None, :]).astype(np.complex64)
+        self._spatial_filter = ((u[:, None] ** 2 + u[None, :] ** 2) <= radius ** 2).astype(np.float32)
         slope = 2 * np.pi / lam * self.separation_m / 2
-        mx = np.round(self.modulation_points_rad[:, 0] / du, 9) * du
-        self._mx_values, self._step_mx = np.unique(mx, return_inverse=True)
-        self._x_factors = np.exp(-1j * slope * _average_abs(u[None, :] + self._mx_values[:, None], du)
-                                 ).astype(np.complex64)  # (n_mx, n): columns
-        my = self.modulation_points_rad[:, 1]
-        self._y_factors = np.exp(-1j * slope * _average_abs(u[None, :] + my[:, None], du)
-                                 ).astype(np.complex64)  # (steps, n): rows
-        self._norm = np.float32(1.0 / (float(n) ** 4 * len(my)))
-        self._kept = ((n - self.n_out) // 2 + self.keep).astype(np.int64)  # kept rows/cols in the FFT plane
+        my = np.round(self.modulation_points_rad[:, 1] / du, 9) * du
+        self._my_values, self._step_my = np.unique(my, return_inverse=True)
+        self._y_factors = (ramp_f[None, :] * np.exp(-1j * slope * _average_abs(
+            u[None, :] + self._my_values[:, None], du))).astype(np.complex64)  # (distinct m_y, n): along u_y
+        mx = self.modulation_points_rad[:, 0]
+        self._x_factors = (ramp_f[None, :] * np.exp(-1j * slope * _average_abs(
+            u[None, :] + mx[:, None], du))).astype(np.complex64)  # (steps, n): along u_x
+        self._norm = np.float32(1.0 / (float(n) ** 4 * len(mx)))
+        self._starts, self._run = _runs(self.keep)
+        self._starts_fft = (n - self.n_out) // 2 + self._starts  # kept runs in the FFT plane
 
     def _build_buffers(self) -> None:
-        n, nk = self.n_fft, len(self.keep)
-        self._pupil_plane = fft.empty((n, n))  # zero outside the pupil, written inside each frame
-        self._pupil_plane[...] = 0
-        sl = slice(self._pad, self._pad + self.n_in)
-        self._pupil_view = self._pupil_plane[sl, sl]
-        self._plane = fft.empty((n, n))
-        self._plan_focal = fft.FFT(self._pupil_plane, self._plane, (0, 1), self.workers)
-        # out-of-place passes: FFTW's estimated plans are as fast as measured ones then (not in place)
-        self._xbuf, self._xout = fft.empty((n, n)), fft.empty((n, n))
-        self._plan_x = fft.FFT(self._xbuf, self._xout, (1,), self.workers)
-        self._xt = np.empty((len(self._mx_values), nk, n), dtype=np.complex64)
-        self._ybuf, self._yout = fft.empty((nk, n)), fft.empty((nk, n))
-        self._plan_y = fft.FFT(self._ybuf, self._yout, (1,), self.workers)
+        """The transforms, all along rows (contiguous): (1) the pupil rows -> A[y, u_x];
+        (2) A transposed, zero-padded -> the focal field transposed, F[u_x, u_y]; (3) the first
+        pass along u_y per distinct m_y -> G[u_x, y'], whose kept rows y' are transposed;
+        (4) the second pass along u_x per step -> the output O[y', x'] on the kept rows."""
+        n, n_in, nk = self.n_fft, self.n_in, len(self.keep)
+        sl = slice(self._pad, self._pad + n_in)
+        self._rows_in, self._rows_out = _zeros((n_in, n)), fft.empty((n_in, n))
+        self._pupil_view = self._rows_in[:, sl]  # written each frame; zero outside the pupil
+        self._focal_in, self._focal = _zeros((n, n)), fft.empty((n, n))
+        # out-of-place transforms: FFTW's estimated plans are as fast as measured ones then
+        self._first_in, self._first_out = fft.empty((n, n)), fft.empty((n, n))
+        self._g = np.empty((len(self._my_values), nk, n), dtype=np.complex64)
+        self._second_in, self._second_out = fft.empty((nk, n)), fft.empty((nk, n))
+        self._second_out_pairs = self._second_out.view(np.float32)  # (re, im) pairs for add_power_runs
+        self.plans = [fft.FFT(a, b, (1,), self.workers) for a, b in (
+            (self._rows_in, self._rows_out), (self._focal_in, self._focal),
+            (self._first_in, self._first_out), (self._second_in, self._second_out))]
+        self._plan_rows, self._plan_focal, self._plan_first, self._plan_second = self.plans
 
-    def focal_field(self, field: np.ndarray) -> np.ndarray:
-        """Focal-plane field (n_fft, n_fft) of a pupil field (n_in, n_in), before the spatial
-        filter and the ramps of the half-pixel-centred transforms (an internal buffer)."""
-        np.multiply(field, self._ramp_in, out=self._pupil_view)
+    def _transposed_focal_field(self) -> np.ndarray:
+        """F[u_x, u_y], the focal field of the pupil field in ``_pupil_view``, before the spatial
+        filter and the ramps (an internal buffer): two row passes, the second on the 2D plane."""
+        np.copyto(self._focal_in[:, self._pad:self._pad + self.n_in], self._plan_rows().T)
         return self._plan_focal()
 
-    def _steps(self, focal: np.ndarray):
-        """Yield each modulation step's output field on the kept columns, (kept, n_fft): x-pass
-        per distinct m_x (kept columns transposed so the y-pass is contiguous), y-pass per step."""
-        for a, x_factor in enumerate(self._x_factors):
-            product3(focal, self._focal_factor, x_factor, self._xbuf)
-            transpose_columns(self._plan_x(), self._kept, self._xt[a])
-        for a, y_factor in zip(self._step_mx, self._y_factors):
-            multiply_rows(self._xt[a], y_factor, self._ybuf)
-            yield self._plan_y()
+    def _steps(self):
+        """Yield each modulation step's output field on the kept rows, (kept, n_fft) complex,
+        viewed as float32 (re, im) pairs."""
+        focal = self._transposed_focal_field()
+        apply_mask(focal, self._spatial_filter)
+        for a, y_factor in enumerate(self._y_factors):
+            multiply_rows(focal, y_factor, self._first_in)
+            g = self._plan_first()
+            for k, s in enumerate(self._starts_fft):  # numpy's transposing copy beats a tiled loop here
+                np.copyto(self._g[a, k * self._run:(k + 1) * self._run], g[:, s:s + self._run].T)
+        for a, x_factor in zip(self._step_my, self._x_factors):
+            multiply_rows(self._g[a], x_factor, self._second_in)
+            self._plan_second()
+            yield self._second_out_pairs
 
     def intensity(self, field: np.ndarray) -> np.ndarray:
         """Output intensity (power per pupil pixel, the sum equals the input power sum |E|^2 that
         passes the spatial filter), shape (n_out, n_out), for a pupil field (n_in, n_in)."""
-        acc = np.zeros((len(self.keep), len(self.keep)), dtype=np.float32)  # (kept columns, kept rows)
-        for y in self._steps(self.focal_field(field)):
-            add_power(y, self._kept, acc)
+        np.multiply(field, self._ramp_in, out=self._pupil_view)
+        nk = len(self.keep)
+        acc = np.zeros((nk, nk), dtype=np.float32)  # (kept rows, kept columns)
+        for y in self._steps():
+            add_power_runs(y, self._starts_fft, self._run, 1, acc)
         out = np.zeros((self.n_out, self.n_out), dtype=np.float32)
-        out[np.ix_(self.keep, self.keep)] = acc.T * self._norm
+        out[np.ix_(self.keep, self.keep)] = acc * self._norm
         return out
 
     def binned_intensity(self, amplitude: np.ndarray, opd_m: np.ndarray, binning: int) -> np.ndarray:
         """Intensity on the kept rows and columns only, binned ``binning`` x ``binning``: the
         detector's view, (kept / b, kept / b), for the pupil field amplitude x exp(i k opd)."""
+        if self._run % binning:
+            raise ValueError(f"the kept runs of {self._run} pixels do not bin by {binning}")
         pupil_field(amplitude, opd_m, 2 * np.pi / self.wavelength_m, self._ramp_in, self._pupil_view)
         m = len(self.keep) // binning
-        acc = np.zeros((m, m), dtype=np.float32)  # (column bin, row bin)
-        for y in self._steps(self._plan_focal()):
-            add_power_binned(y, self._kept, binning, acc)
-        return acc.T * self._norm
+        acc = np.zeros((m, m), dtype=np.float32)
+        for y in self._steps():
+            add_power_runs(y, self._starts_fft, self._run, binning, acc)
+        return acc * self._norm
 
     def forward(self, wavefront: hcipy.Wavefront) -> hcipy.Field:
         """Modulation-averaged output power (HCIPy's ``wf.power`` convention) on ``output_grid``."""
         e = np.asarray(wavefront.electric_field).reshape(self.n_in, self.n_in)
         power = self.intensity(e.astype(np.complex64)) * self.delta_m ** 2
         return hcipy.Field(power.ravel().astype(float), self.output_grid)
+
 
 class PyramidWFS:
     """The Keck PyWFS: fast optics, detector binning, photon and read noise, normalised slopes.

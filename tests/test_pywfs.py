@@ -3,8 +3,7 @@ import numpy as np
 import pytest
 import hcipy
 
-from e2e._kernels import (add_power, add_power_binned, add_power_binned_numpy, add_power_numpy, cubic_shift_add,
-                          multiply_rows, product3, transpose_columns, transpose_columns_numpy)
+from e2e._kernels import add_power_runs, add_power_runs_numpy, apply_mask, cubic_shift_add, multiply_rows
 from e2e.atmosphere import cubic_weights
 from e2e.config import WFSConfig
 from e2e.pywfs import H_BAND_PHOTONS_PER_S_M2, FastModulatedPyramid, PyramidWFS, fft_size
@@ -100,25 +99,20 @@ def test_interaction_matrix_columns_correlate_with_hcipy(setup80):
 def test_numba_kernels_equal_their_numpy_expressions(rng):
     cplx = lambda *shape: (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)).astype(np.complex64)
     x = cplx(20, 24)
-    cols = np.array([1, 2, 5, 7, 8, 20, 23])
-    xt = np.empty((7, 20), np.complex64)
-    transpose_columns(x, cols, xt)
-    np.testing.assert_array_equal(xt, transpose_columns_numpy(x, cols))
-    f, ff, out = cplx(20), cplx(20, 24), np.empty((7, 20), np.complex64)
+    starts, length = np.array([1, 9, 16]), 6
+    xt = cplx(18, 20)
+    f, out = cplx(20), np.empty((18, 20), np.complex64)
     multiply_rows(xt, f, out)
     np.testing.assert_allclose(out, xt * f[None, :], rtol=1e-6)
-    out3 = np.empty((20, 24), np.complex64)
-    g = cplx(24)
-    product3(x, ff, g, out3)
-    np.testing.assert_allclose(out3, x * ff * g[None, :], rtol=1e-5)
-    rows = np.array([0, 3, 4, 5, 18, 19])
-    acc = np.zeros((7, 6), np.float32)
-    add_power(out, rows, acc)
-    np.testing.assert_allclose(acc, add_power_numpy(out, rows), rtol=1e-5)
-    y = cplx(8, 30)
-    accb = np.zeros((4, 3), np.float32)
-    add_power_binned(y, rows, 2, accb)
-    np.testing.assert_allclose(accb, add_power_binned_numpy(y, rows, 2), rtol=1e-5)
+    mask, masked = (rng.random((20, 24)) > 0.5).astype(np.float32), x.copy()
+    apply_mask(masked, mask)
+    np.testing.assert_array_equal(masked, x * mask)
+    y = cplx(12, 30)
+    for binning in (1, 2, 3):
+        acc = np.zeros((12 // binning, 18 // binning), np.float32)
+        add_power_runs(y.view(np.float32), starts, length, binning, acc)
+        add_power_runs(y.view(np.float32), starts, length, binning, acc)  # it accumulates
+        np.testing.assert_allclose(acc, 2 * add_power_runs_numpy(y, starts, length, binning), rtol=1e-5)
     screen = rng.standard_normal((40, 50))
     acc = np.zeros((16, 16))
     wy, wx = cubic_weights(0.3), cubic_weights(0.8)
@@ -159,7 +153,7 @@ def test_fftw_and_scipy_paths_agree(rng):
     e = (aperture * np.exp(1j * random_phase(grid, rng))).shaped.astype(np.complex64)
     a = FastModulatedPyramid(grid, WL, 36 * D / 32, 5 * WL / D, 12, output_pixels=72)
     b = FastModulatedPyramid(grid, WL, 36 * D / 32, 5 * WL / D, 12, output_pixels=72)
-    for plan in (b._plan_focal, b._plan_x, b._plan_y):
+    for plan in b.plans:
         plan.fftw = False  # the scipy.fft path
     ia, ib = a.intensity(e), b.intensity(e)
     assert np.abs(ia - ib).max() < 1e-5 * ia.max()
