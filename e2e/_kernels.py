@@ -71,20 +71,38 @@ def add_power_runs(y, starts, length, binning, acc):  # pragma: no cover - numba
 
 
 @njit(cache=True, fastmath=True)
+def ell_matvec(volts, scale, index, value, out):  # pragma: no cover - numba
+    """out[i] = scale * sum_k value[i, k] * volts[index[i, k]]: a sparse matrix-vector product
+    with a fixed number of entries per row (ELLPACK; padding entries have value 0)."""
+    for i in range(index.shape[0]):
+        total = np.float32(0.0)
+        for k in range(index.shape[1]):
+            total += value[i, k] * volts[index[i, k]]
+        out[i] = scale * total
+
+
+@njit(cache=True, fastmath=True)
 def cubic_shift_add(screen, row0, col0, wy, wx, weight, out):  # pragma: no cover - numba
     """out += weight * (screen sampled at (row0 + i + fy, col0 + j + fx)), periodic, with the
     4-tap weights wy, wx of the fractional offsets (separable cubic convolution)."""
     ny, nx = screen.shape
     n = out.shape[0]
+    tmp = np.empty((n + 3, n), dtype=np.float64)
+    c = col0 - 1
+    contiguous = 0 <= c and c + n + 3 <= nx  # no wrap-around in x: plain slices, which vectorise
     cols = np.empty(n + 3, dtype=np.int64)
     for j in range(n + 3):
-        cols[j] = (col0 - 1 + j) % nx
-    tmp = np.empty((n + 3, n), dtype=np.float64)
+        cols[j] = (c + j) % nx
     for i in range(n + 3):
         row = screen[(row0 - 1 + i) % ny]
-        for j in range(n):
-            tmp[i, j] = (wx[0] * row[cols[j]] + wx[1] * row[cols[j + 1]] + wx[2] * row[cols[j + 2]]
-                         + wx[3] * row[cols[j + 3]])
+        if contiguous:
+            for j in range(n):
+                tmp[i, j] = (wx[0] * row[c + j] + wx[1] * row[c + j + 1] + wx[2] * row[c + j + 2]
+                             + wx[3] * row[c + j + 3])
+        else:
+            for j in range(n):
+                tmp[i, j] = (wx[0] * row[cols[j]] + wx[1] * row[cols[j + 1]] + wx[2] * row[cols[j + 2]]
+                             + wx[3] * row[cols[j + 3]])
     w0, w1, w2, w3 = weight * wy[0], weight * wy[1], weight * wy[2], weight * wy[3]
     for i in range(n):
         for j in range(n):

@@ -162,7 +162,8 @@ class FrozenFlowLayer:
     def add_to(self, out: np.ndarray, t_s: float, weight: float) -> None:
         """``out += weight * opd_m(t_s)``, fused (numba)."""
         start, frac = self._offset(t_s)
-        cubic_shift_add(self.screen, int(start[0]), int(start[1]), cubic_weights(frac[0]),
+        ny, nx = self.screen.shape  # the screen is periodic: start inside it (no wrap, mostly)
+        cubic_shift_add(self.screen, int(start[0]) % ny, int(start[1]) % nx, cubic_weights(frac[0]),
                         cubic_weights(frac[1]), float(weight), out)
 
 

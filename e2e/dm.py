@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import hcipy
 
+from ._kernels import ell_matvec
 from .config.system import DMConfig
 
 
@@ -22,6 +23,29 @@ def controlled_actuators(actuators_across: int) -> np.ndarray:
     ij = np.indices((actuators_across, actuators_across)).reshape(2, -1).T
     r = np.hypot(ij[:, 0] - c, ij[:, 1] - c)
     return ij[r <= actuators_across / 2]
+
+
+class SparseInfluence:
+    """The influence functions on some pixels, each pixel with the few actuators that reach it:
+    HCIPy's Xinetics functions have a finite support (about 9 pitches across), so a pixel sees
+    at most ~80 of the 349 actuators. The OPD of a command then costs 5x fewer multiply-adds
+    than the dense (n_pix, m) product, with the same numbers to float32 rounding."""
+
+    def __init__(self, influence: np.ndarray):
+        nonzero = influence != 0
+        width = max(int(nonzero.sum(axis=1).max()), 1)
+        self.index = np.zeros((influence.shape[0], width), dtype=np.int32)
+        self.value = np.zeros((influence.shape[0], width), dtype=np.float32)
+        for i, row in enumerate(nonzero):
+            actuators = np.flatnonzero(row)
+            self.index[i, :actuators.size] = actuators
+            self.value[i, :actuators.size] = influence[i, actuators]
+
+    def opd(self, volts: np.ndarray, scale: float, out: np.ndarray | None = None) -> np.ndarray:
+        """scale x (influence @ volts) on the pixels, float32 (into ``out`` if given)."""
+        out = np.empty(self.index.shape[0], dtype=np.float32) if out is None else out
+        ell_matvec(np.asarray(volts, dtype=np.float32), np.float32(scale), self.index, self.value, out)
+        return out
 
 
 class DeformableMirror:

@@ -18,7 +18,9 @@ import numpy as np
 from .atmosphere import Atmosphere, seeing_arcsec
 from .control import Controller
 from .control.pol import CommandHistory, pol_commands
+from .dm import SparseInfluence
 from .errors import LoopDivergedError
+from .reconstruction import StackedReconstruction, row_space_basis
 from .system import AOSystem
 from .telemetry import Telemetry
 from .vibration import Vibrations
@@ -60,16 +62,15 @@ class ClosedLoop:
         depth = int(np.ceil(max(self.delay_frames, self.pol_lag_frames))) + 2
         self.history = CommandHistory(depth, m)
         sup = system.support
-        self._influence = np.ascontiguousarray(system.dm.influence[sup])  # (n_sup, m)
-        self._opd_per_volt = system.dm.volts_to_opd_m
+        self._influence = SparseInfluence(system.dm.influence[sup])  # on the support pixels
         self._fit = np.ascontiguousarray(system.dm.fitting_matrix[:, sup]) if cfg.atmosphere.mode == "dm" else None
         self._ptt = _ptt_basis(system)
         self._w = system.weights.astype(np.float64)
         self._remove_ptt = cfg.atmosphere.remove_ptt
         self._k_h = 2 * np.pi / cfg.wfs.wavelength_m
         self._v2um = cfg.dm.volts_to_opd_um
-        self._m = m
         self._pol_cm = system.cm if pol_cm is None else pol_cm
+        self._slope_basis = row_space_basis(system.calibration.reconstructor)
         self.set_command_matrix(system.cm)
         self.listeners: list = []  # predictors in training: they see every frame's r and POL
         self._wfs_opd = np.zeros((system.n, system.n), dtype=np.float32)
@@ -84,8 +85,8 @@ class ClosedLoop:
 
     def set_command_matrix(self, cm: np.ndarray) -> None:
         """The controller's CM (e.g. the predictor's modal gains after a swap); CM_full and the
-        POL reconstructor stay. One stacked product per frame gives all three."""
-        self._cm_all = np.ascontiguousarray(np.vstack([cm, self.system.cm_full, self._pol_cm]))
+        POL reconstructor stay. One stacked reconstruction per frame gives all three."""
+        self.reconstruction = StackedReconstruction(self._slope_basis, [cm, self.system.cm_full, self._pol_cm])
 
     def set_controller(self, controller: Controller, cm: np.ndarray | None = None) -> None:
         """Swap the controller in the middle of a run, as done on sky (and its CM if given)."""
@@ -110,6 +111,10 @@ class ClosedLoop:
         coeffs = (self._ptt * self._w[:, None]).T @ opd
         return self._ptt @ coeffs
 
+    def _dm_opd_m(self, volts: np.ndarray) -> np.ndarray:
+        """The DM's OPD (m) on the support pixels for commands ``volts``."""
+        return self._influence.opd(volts, self.system.dm.volts_to_opd_m)
+
     def step(self) -> None:
         """Advance the loop by one frame."""
         t = (self.k + 0.5) / self.frame_rate_hz
@@ -118,16 +123,14 @@ class ClosedLoop:
         if self._fit is not None:  # turbulence played on the DM: fitted, no spatial frequency beyond it
             turb_v = self._fit @ turb.astype(np.float32)
             total_v, _ = self.system.dm.clip(turb_v + dm_mean_v)
-            residual = (self._influence @ total_v) * self._opd_per_volt
+            residual = self._dm_opd_m(total_v)
             self.turbulence_v = -turb_v
         else:
-            residual = turb + (self._influence @ dm_mean_v) * self._opd_per_volt
+            residual = turb + self._dm_opd_m(dm_mean_v)
         sup = self.system.support
         self._wfs_opd.ravel()[sup] = residual
         slopes = self.system.wfs.measure(self._wfs_opd, self.noise_rng)
-        m = self._m
-        rec = self._cm_all @ (slopes - self._s_ref).astype(np.float32)
-        r, r_full, r_pol = rec[:m], rec[m:2 * m], rec[2 * m:]
+        r, r_full, r_pol = self.reconstruction(slopes - self._s_ref)
         pol = pol_commands(r_pol, self.history, self.pol_lag_frames)
         for listener in self.listeners:
             listener.observe(r, pol)

@@ -159,8 +159,9 @@ class FastModulatedPyramid:
         self._y_factors = (ramp_f[None, :] * np.exp(-1j * slope * _average_abs(
             u[None, :] + self._my_values[:, None], du))).astype(np.complex64)  # (distinct m_y, n): along u_y
         mx = self.modulation_points_rad[:, 0]
-        self._x_factors = (ramp_f[None, :] * np.exp(-1j * slope * _average_abs(
+        x_factors = (ramp_f[None, :] * np.exp(-1j * slope * _average_abs(
             u[None, :] + mx[:, None], du))).astype(np.complex64)  # (steps, n): along u_x
+        self._x_factors_by_my = [x_factors[self._step_my == a] for a in range(len(self._my_values))]
         self._norm = np.float32(1.0 / (float(n) ** 4 * len(mx)))
         self._starts, self._run = _runs(self.keep)
         self._starts_fft = (n - self.n_out) // 2 + self._starts  # kept runs in the FFT plane
@@ -177,7 +178,11 @@ class FastModulatedPyramid:
         self._focal_in, self._focal = _zeros((n, n)), fft.empty((n, n))
         # out-of-place transforms: FFTW's estimated plans are as fast as measured ones then
         self._first_in, self._first_out = fft.empty((n, n)), fft.empty((n, n))
-        self._g = np.empty((len(self._my_values), nk, n), dtype=np.complex64)
+        self._g = np.empty((nk, n), dtype=np.complex64)  # the first pass's kept rows, transposed
+        run = self._run
+        self._kept_copies = [(self._g[k * run:(k + 1) * run], self._first_out[:, s:s + run].T)
+                             for k, s in enumerate(self._starts_fft)]
+        self._focal_copy = (self._focal_in[:, sl], self._rows_out.T)
         self._second_in, self._second_out = fft.empty((nk, n)), fft.empty((nk, n))
         self._second_out_pairs = self._second_out.view(np.float32)  # (re, im) pairs for add_power_runs
         self.plans = [fft.FFT(a, b, (1,), self.workers) for a, b in (
@@ -185,35 +190,32 @@ class FastModulatedPyramid:
             (self._first_in, self._first_out), (self._second_in, self._second_out))]
         self._plan_rows, self._plan_focal, self._plan_first, self._plan_second = self.plans
 
-    def _transposed_focal_field(self) -> np.ndarray:
-        """F[u_x, u_y], the focal field of the pupil field in ``_pupil_view``, before the spatial
-        filter and the ramps (an internal buffer): two row passes, the second on the 2D plane."""
-        np.copyto(self._focal_in[:, self._pad:self._pad + self.n_in], self._plan_rows().T)
-        return self._plan_focal()
-
-    def _steps(self):
-        """Yield each modulation step's output field on the kept rows, (kept, n_fft) complex,
-        viewed as float32 (re, im) pairs."""
-        focal = self._transposed_focal_field()
+    def _accumulate(self, binning: int, acc: np.ndarray) -> np.ndarray:
+        """Add every modulation step's output intensity on the kept rows and columns, binned
+        ``binning`` x ``binning``, to ``acc``, for the pupil field in ``_pupil_view``. The steps
+        that share an m_y run right after their first pass, while its output is in cache."""
+        self._plan_rows()
+        np.copyto(*self._focal_copy)  # A[y, u_x] transposed, zero-padded
+        focal = self._plan_focal()  # F[u_x, u_y]
         apply_mask(focal, self._spatial_filter)
-        for a, y_factor in enumerate(self._y_factors):
+        first, second = self._plan_first, self._plan_second
+        for y_factor, x_factors in zip(self._y_factors, self._x_factors_by_my):
             multiply_rows(focal, y_factor, self._first_in)
-            g = self._plan_first()
-            for k, s in enumerate(self._starts_fft):  # numpy's transposing copy beats a tiled loop here
-                np.copyto(self._g[a, k * self._run:(k + 1) * self._run], g[:, s:s + self._run].T)
-        for a, x_factor in zip(self._step_my, self._x_factors):
-            multiply_rows(self._g[a], x_factor, self._second_in)
-            self._plan_second()
-            yield self._second_out_pairs
+            first()
+            for copy in self._kept_copies:  # numpy's transposing copy beats a tiled loop here
+                np.copyto(*copy)
+            for x_factor in x_factors:
+                multiply_rows(self._g, x_factor, self._second_in)
+                second()
+                add_power_runs(self._second_out_pairs, self._starts_fft, self._run, binning, acc)
+        return acc
 
     def intensity(self, field: np.ndarray) -> np.ndarray:
         """Output intensity (power per pupil pixel, the sum equals the input power sum |E|^2 that
         passes the spatial filter), shape (n_out, n_out), for a pupil field (n_in, n_in)."""
         np.multiply(field, self._ramp_in, out=self._pupil_view)
         nk = len(self.keep)
-        acc = np.zeros((nk, nk), dtype=np.float32)  # (kept rows, kept columns)
-        for y in self._steps():
-            add_power_runs(y, self._starts_fft, self._run, 1, acc)
+        acc = self._accumulate(1, np.zeros((nk, nk), dtype=np.float32))  # (kept rows, kept columns)
         out = np.zeros((self.n_out, self.n_out), dtype=np.float32)
         out[np.ix_(self.keep, self.keep)] = acc * self._norm
         return out
@@ -225,10 +227,7 @@ class FastModulatedPyramid:
             raise ValueError(f"the kept runs of {self._run} pixels do not bin by {binning}")
         pupil_field(amplitude, opd_m, 2 * np.pi / self.wavelength_m, self._ramp_in, self._pupil_view)
         m = len(self.keep) // binning
-        acc = np.zeros((m, m), dtype=np.float32)
-        for y in self._steps():
-            add_power_runs(y, self._starts_fft, self._run, binning, acc)
-        return acc * self._norm
+        return self._accumulate(binning, np.zeros((m, m), dtype=np.float32)) * self._norm
 
     def forward(self, wavefront: hcipy.Wavefront) -> hcipy.Field:
         """Modulation-averaged output power (HCIPy's ``wf.power`` convention) on ``output_grid``."""

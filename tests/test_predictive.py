@@ -134,14 +134,16 @@ def test_swap_in_the_middle_of_a_run_changes_the_command_matrix():
     loop = make_loop(cfg, 0.3, system)
     for _ in range(50):
         loop.step()
-    before = loop._cm_all.copy()
+    before = loop.reconstruction.effective_matrix
     other = system.calibration.command_matrix(cfg.controller.model_copy(update={"ho_gain": 0.0}), system.dm, 10.95)
     loop.set_controller(LeakyIntegrator(0.2, 0.99), other)
     for _ in range(50):
         loop.step()
     assert loop.controller.gain == 0.2
-    assert not np.allclose(loop._cm_all, before)
-    np.testing.assert_array_equal(loop._cm_all[system.dm.num_actuators:], before[system.dm.num_actuators:])  # CM_full, POL
+    after = loop.reconstruction.effective_matrix
+    m = system.dm.num_actuators
+    assert not np.allclose(after[:m], before[:m])
+    np.testing.assert_array_equal(after[m:], before[m:])  # CM_full and the POL CM stay
 
 
 @pytest.mark.parametrize("bad", [

@@ -114,15 +114,16 @@ def test_numba_kernels_equal_their_numpy_expressions(rng):
         add_power_runs(y.view(np.float32), starts, length, binning, acc)  # it accumulates
         np.testing.assert_allclose(acc, 2 * add_power_runs_numpy(y, starts, length, binning), rtol=1e-5)
     screen = rng.standard_normal((40, 50))
-    acc = np.zeros((16, 16))
     wy, wx = cubic_weights(0.3), cubic_weights(0.8)
-    cubic_shift_add(screen, 37, -3, wy, wx, 2.0, acc)
-    rows_i = (np.arange(37 - 1, 37 + 16 + 2)) % 40
-    cols_i = (np.arange(-3 - 1, -3 + 16 + 2)) % 50
-    block = screen[np.ix_(rows_i, cols_i)]
-    ax = sum(wx[t] * block[:, t:t + 16] for t in range(4))
-    ref = sum(wy[t] * ax[t:t + 16] for t in range(4))
-    np.testing.assert_allclose(acc, 2.0 * ref, rtol=1e-12, atol=1e-12)
+    for col0 in (-3, 5, 32, 33):  # wrapping in x, inside, the last start without wrapping, wrapping
+        acc = np.zeros((16, 16))
+        cubic_shift_add(screen, 37, col0, wy, wx, 2.0, acc)
+        rows_i = (np.arange(37 - 1, 37 + 16 + 2)) % 40
+        cols_i = (np.arange(col0 - 1, col0 + 16 + 2)) % 50
+        block = screen[np.ix_(rows_i, cols_i)]
+        ax = sum(wx[t] * block[:, t:t + 16] for t in range(4))
+        ref = sum(wy[t] * ax[t:t + 16] for t in range(4))
+        np.testing.assert_allclose(acc, 2.0 * ref, rtol=1e-12, atol=1e-12)
 
 
 def test_32_modulation_points_converge_to_a_continuous_modulation(setup80):
