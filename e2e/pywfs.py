@@ -10,13 +10,18 @@ points is done as HCIPy's fast method does: the pyramid is shifted instead of th
 step costs one mask product and one FFT.
 
 Speed: the two Fraunhofer transforms are zero-padded FFTs of ``N = q * N_in`` points instead of
-matrix Fourier transforms. The half-pixel-centred grids (no sample on the axis, as in HCIPy)
-only add separable phase ramps, which are folded into the precomputed masks; all steps go
-through batched ``scipy.fft`` calls in complex64. The focal sampling q sets the period q D of
-the output plane, so it must leave a margin around the four pupil images for the diffraction
-tails of the pyramid edges: q = 3 (config ``wfs.focal_sampling``), what HCIPy itself needs
-(``q >= ceil(output extent / pupil)``), keeps the detector images within 3 % of the peak of
-the converged (q -> infinity) images and the interaction-matrix columns correlated above 0.995.
+matrix Fourier transforms, all of them row passes over contiguous complex64 buffers (FFTW through
+pyfftw, or ``scipy.fft``). The half-pixel-centred grids (no sample on the axis, as in HCIPy)
+only add separable phase ramps, which are folded into the pass factors. The first transform
+skips the zero rows of the padded pupil and leaves the focal field transposed; the pyramid
+phase is separable, so the second transform is one pass along u_y per distinct m_y (7 for 12
+steps) and one pass along u_x per step on the output rows that hold the pupil images.
+
+The focal sampling q sets the period q D of the output plane, so it must leave a margin around
+the four pupil images for the diffraction tails of the pyramid edges: q = 3 (config
+``wfs.focal_sampling``), what HCIPy itself needs (``q >= ceil(output extent / pupil)``), keeps
+the detector images within 3 % of the peak of the converged (q -> infinity) images and the
+interaction-matrix columns correlated above 0.995.
 
 Detector: the output intensity (power per pupil pixel, summed over the steps / num_steps) is
 binned onto the PyWFS detector (``pixels_across_pupil``), photon noise (Poisson) and read noise

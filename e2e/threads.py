@@ -1,5 +1,6 @@
 """Thread pools: the loop's matrix-vector products are small, and BLAS threads spinning beside
-the FFTs slow them down 10-30x on a loaded 2-core machine, so the loop runs BLAS on one thread."""
+the FFTs slow them down 10-30x on a loaded 2-core machine, so the loop runs BLAS on one thread.
+FFTW's own (OpenMP) threads are left to ``wfs.fft_workers``."""
 from __future__ import annotations
 
 from contextlib import contextmanager
@@ -7,8 +8,8 @@ from contextlib import contextmanager
 
 @contextmanager
 def single_threaded_blas():
-    """Limit BLAS/OpenMP pools to one thread for the duration of the block."""
+    """Limit the BLAS pools to one thread for the duration of the block."""
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(limits=1):
+    with threadpool_limits(limits=1, user_api="blas"):
         yield

@@ -143,7 +143,9 @@ class WFSConfig(Section):
         "(tests/test_pywfs.py)"))
     slopes_normalisation: Literal["global", "local"] = Field("global", description=(
         "'global': differences over the mean flux per valid pixel; 'local': over each pixel's sum"))
-    fft_workers: int = Field(1, ge=1, le=64, description="threads of scipy.fft in the PyWFS")
+    fft_workers: int = Field(1, ge=1, le=64, description=(
+        "threads of each PyWFS FFT (FFTW or scipy.fft); 1: on 2 cores, 2 threads made the 80-px loop slower "
+        "(the transforms are short, ~30 us, and the threads wake up for each)"))
 
 
 class DMConfig(Section):
