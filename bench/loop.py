@@ -132,10 +132,15 @@ def time_hcipy(cfg, system, n_frames: int) -> dict:
 def time_our_stages(cfg, system, n: int) -> dict:
     loop = make_loop(cfg, 2.0, system)
     wfs = system.wfs
-    opd = np.zeros((system.n, system.n))
+    opd = np.zeros((system.n, system.n), dtype=np.float32)
     out = {}
-    for name, fn in (("atmosphere", lambda: loop.atmosphere.opd_m(0.01)),
-                     ("pywfs", lambda: wfs.measure(opd, loop.noise_rng))):
+    slopes = np.zeros(wfs.num_slopes, dtype=np.float32)
+    volts = np.ones(system.dm.num_actuators, dtype=np.float32)
+    for name, fn in (("atmosphere", lambda: loop.atmosphere.opd_m(0.51)),
+                     ("pywfs", lambda: wfs.measure(opd, loop.noise_rng)),
+                     ("pywfs_noise_free", lambda: wfs.measure(opd)),
+                     ("reconstruction", lambda: loop.reconstruction(slopes)),
+                     ("dm", lambda: loop._dm_opd_m(volts))):
         ts = []
         for _ in range(n):
             t = time.perf_counter()

@@ -109,6 +109,27 @@ def cubic_shift_add(screen, row0, col0, wy, wx, weight, out):  # pragma: no cove
             out[i, j] += w0 * tmp[i, j] + w1 * tmp[i + 1, j] + w2 * tmp[i + 2, j] + w3 * tmp[i + 3, j]
 
 
+@njit(cache=True, fastmath=True)
+def cubic_weights_into(frac, out):  # pragma: no cover - numba
+    """Catmull-Rom weights of the samples at offsets -1, 0, 1, 2 (``atmosphere.cubic_weights``)."""
+    f2, f3 = frac * frac, frac * frac * frac
+    out[0] = 0.5 * (-f3 + 2 * f2 - frac)
+    out[1] = 0.5 * (3 * f3 - 5 * f2 + 2)
+    out[2] = 0.5 * (-3 * f3 + 4 * f2 + frac)
+    out[3] = 0.5 * (f3 - f2)
+
+
+@njit(cache=True, fastmath=True)
+def add_layers(screens, row0, col0, frac_row, frac_col, weight, out):  # pragma: no cover - numba
+    """out += sum over layers of weight[l] x screen l shifted to (row0 + frac_row, col0 + frac_col)
+    (``cubic_shift_add`` for every layer in one call)."""
+    wy, wx = np.empty(4), np.empty(4)
+    for k in range(len(screens)):
+        cubic_weights_into(frac_row[k], wy)
+        cubic_weights_into(frac_col[k], wx)
+        cubic_shift_add(screens[k], row0[k], col0[k], wy, wx, weight[k], out)
+
+
 # -- references -------------------------------------------------------------------------------
 def runs_index(starts, length):
     return (np.asarray(starts)[:, None] + np.arange(length)[None, :]).ravel()

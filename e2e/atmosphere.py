@@ -21,7 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.fft
 
-from ._kernels import cubic_shift_add
+from numba.typed import List
+
+from ._kernels import add_layers
 from .config.system import AtmosphereConfig
 
 R0_WAVELENGTH_M = 500e-9
@@ -148,7 +150,7 @@ class FrozenFlowLayer:
 
     def opd_m(self, t_s: float) -> np.ndarray:
         """OPD (m, r0 = 1 m) seen by the (n, n) pupil pixels at time ``t_s`` (cubic interpolation,
-        plain numpy: the reference of :meth:`add_to`)."""
+        plain numpy: the reference of the fused kernel of :meth:`Atmosphere.opd_m`)."""
         start, frac = self._offset(t_s)
         ny, nx = self.screen.shape
         rows = np.arange(start[0] - 1, start[0] + self.n + 2) % ny
@@ -158,13 +160,6 @@ class FrozenFlowLayer:
         n = self.n
         along_x = wx[0] * block[:, 0:n] + wx[1] * block[:, 1:n + 1] + wx[2] * block[:, 2:n + 2] + wx[3] * block[:, 3:n + 3]
         return wy[0] * along_x[0:n] + wy[1] * along_x[1:n + 1] + wy[2] * along_x[2:n + 2] + wy[3] * along_x[3:n + 3]
-
-    def add_to(self, out: np.ndarray, t_s: float, weight: float) -> None:
-        """``out += weight * opd_m(t_s)``, fused (numba)."""
-        start, frac = self._offset(t_s)
-        ny, nx = self.screen.shape  # the screen is periodic: start inside it (no wrap, mostly)
-        cubic_shift_add(self.screen, int(start[0]) % ny, int(start[1]) % nx, cubic_weights(frac[0]),
-                        cubic_weights(frac[1]), float(weight), out)
 
 
 class SeeingSeries:
@@ -204,6 +199,9 @@ class Atmosphere:
         self.layers = [FrozenFlowLayer(s, n_pupil, pixel_m, duration_s, cfg.outer_scale_m,
                                        cfg.screen_max_pixels, rng) for s in self.specs]
         self._weights = np.array([np.sqrt(s.cn2_fraction) for s in self.specs])
+        self._screens = List([layer.screen for layer in self.layers])  # for the one-call kernel
+        self._velocities = np.array([layer.velocity_px_per_s for layer in self.layers])  # (layers, 2)
+        self._shapes = np.array([layer.screen.shape for layer in self.layers])
 
     @property
     def repeats_after_s(self) -> float:
@@ -214,8 +212,11 @@ class Atmosphere:
         """Turbulent OPD (m), shape (n, n), at time ``t_s`` (s)."""
         scale = self.seeing(t_s) ** (-5.0 / 6.0)
         total = np.zeros((self.layers[0].n, self.layers[0].n))
-        for w, layer in zip(self._weights, self.layers):
-            layer.add_to(total, t_s, w * scale)
+        offset = -self._velocities * t_s  # as FrozenFlowLayer._offset, for all layers at once
+        start = np.floor(offset)
+        frac = offset - start
+        start = start.astype(np.int64) % self._shapes  # periodic screens: start inside them
+        add_layers(self._screens, start[:, 0], start[:, 1], frac[:, 0], frac[:, 1], self._weights * scale, total)
         return total
 
     def coherence_time_s(self, t_s: float = 0.0) -> float:

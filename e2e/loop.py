@@ -144,8 +144,8 @@ class ClosedLoop:
         turb_rms = self._rms(turb)
         self.last = dict(
             time_s=t,
-            cl_filt_nm=float(np.sqrt(np.mean(r * r))) * self._v2um * 1e3,
-            cl_full_nm=float(np.sqrt(np.mean(r_full * r_full))) * self._v2um * 1e3,
+            cl_filt_nm=float(np.sqrt(r @ r / r.size)) * self._v2um * 1e3,
+            cl_full_nm=float(np.sqrt(r_full @ r_full / r_full.size)) * self._v2um * 1e3,
             residual_nm=res_rms * 1e9,
             strehl_h=float(np.exp(-(self._k_h * res_rms) ** 2)),
             r0_m=self.atmosphere.seeing(t),
