@@ -14,7 +14,7 @@ matrix ``CM_full`` and the controller's ``CM`` (number of modes, LO/HO modal gai
 residual; the integrator of Eq. 1 subtracts it.
 
 The interaction matrix, the mode commands and the reference are cached on disk, keyed by a hash
-of everything that produced them.
+of everything that produced them: the configuration and the code (``CALIBRATION_CODE``).
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ import json
 import logging
 import os
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -94,10 +94,25 @@ class Calibration:
         return cm.astype(np.float32)
 
 
+CALIBRATION_CODE = ("calibration.py", "pywfs.py", "_kernels.py", "fft.py", "dm.py", "telescope.py")
+"""The modules whose code produces a calibration: a change in any of them, even one that only
+moves the rounding, gives new cache keys, so a cached calibration is always the one this code
+would compute (and a run gives the same numbers with a cold cache and a warm one)."""
+
+
+@lru_cache(maxsize=1)
+def _code_fingerprint() -> str:
+    here = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for name in CALIBRATION_CODE:
+        digest.update((here / name).read_bytes())
+    return digest.hexdigest()[:16]
+
+
 def calibration_key(parts: dict) -> str:
-    """Stable hash of the configuration that produced a calibration."""
+    """Stable hash of the configuration and the code that produced a calibration."""
     text = json.dumps(parts, sort_keys=True, default=str)
-    return hashlib.sha256(f"{__version__}|{text}".encode()).hexdigest()[:16]
+    return hashlib.sha256(f"{__version__}|{_code_fingerprint()}|{text}".encode()).hexdigest()[:16]
 
 
 def calibrate(wfs: PyramidWFS, dm: DeformableMirror, pupil_grid: hcipy.Grid, diameter_m: float,

@@ -69,6 +69,17 @@ def test_calibration_is_cached_by_config(tiny_system):
     assert bright.calibration.key == key
 
 
+def test_calibration_key_follows_the_code(monkeypatch):
+    """A cached calibration made by other code (even one that only moves the rounding) is not reused."""
+    import e2e.calibration as calibration
+
+    key = calibration.calibration_key({"a": 1})
+    assert calibration.calibration_key({"a": 1}) == key
+    monkeypatch.setattr(calibration, "_code_fingerprint", lambda: "edited pywfs.py")
+    assert calibration.calibration_key({"a": 1}) != key
+    assert set(calibration.CALIBRATION_CODE) >= {"pywfs.py", "_kernels.py", "dm.py"}
+
+
 def test_bright_star_on_the_reference_system_reaches_the_papers_strehl():
     """Paper (Bond et al. 2020): Strehl above 65 % in H for H = 5 with the Keck PyWFS."""
     cfg = config_from_dict({"wfs": {"guide_star_mag_h": 5.0}, "loop": {"seconds": 0.3}})
