@@ -1,8 +1,6 @@
-"""Small fused loops (numba) for the hot paths of the fast PyWFS and the atmosphere; each is
-checked against its plain numpy expression (the ``*_numpy`` functions) in the tests.
-
-The PyWFS works one modulation step at a time so that each step's arrays (~0.3 MB) stay in
-cache between the kernels and the FFT."""
+"""Small fused loops (numba) for the hot paths of the fast PyWFS, the DM and the atmosphere; each
+is checked in the tests against its plain numpy expression (the ``*_numpy`` functions here, the
+dense influence product, the layer-by-layer atmosphere)."""
 from __future__ import annotations
 
 import numpy as np

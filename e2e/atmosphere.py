@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft
-
 from numba.typed import List
 
 from ._kernels import add_layers

@@ -2,8 +2,9 @@
 otherwise. The PyWFS repeats the same transforms every frame: FFTW is 2.5-3x faster than pocketfft
 on these sizes here. Plans use FFTW_ESTIMATE, not FFTW_MEASURE: measured plans differ from run to
 run, and so would the rounding, which a closed loop amplifies until two runs of the same config
-differ; estimated out-of-place plans are as fast here as measured ones (in place they are 1.7x
-slower), so the PyWFS keeps separate input and output buffers."""
+differ; estimated out-of-place plans are within 15 % of measured ones on the PyWFS's 240-point
+row passes (in place they are 1.7x slower), so the PyWFS keeps separate input and output
+buffers."""
 from __future__ import annotations
 
 import numpy as np

@@ -56,6 +56,7 @@ def fft_size(minimum: float, output_pixels: int) -> int:
 
 
 def _zeros(shape) -> np.ndarray:
+    """A zeroed complex64 FFT buffer."""
     buffer = fft.empty(shape)
     buffer[...] = 0
     return buffer
@@ -181,7 +182,7 @@ class FastModulatedPyramid:
         self._rows_in, self._rows_out = _zeros((n_in, n)), fft.empty((n_in, n))
         self._pupil_view = self._rows_in[:, sl]  # written each frame; zero outside the pupil
         self._focal_in, self._focal = _zeros((n, n)), fft.empty((n, n))
-        # out-of-place transforms: FFTW's estimated plans are as fast as measured ones then
+        # out-of-place transforms: in place, FFTW's estimated plans are much slower
         self._first_in, self._first_out = fft.empty((n, n)), fft.empty((n, n))
         self._g = np.empty((nk, n), dtype=np.complex64)  # the first pass's kept rows, transposed
         run = self._run
