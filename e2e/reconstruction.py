@@ -1,13 +1,14 @@
 """The RTC's reconstruction of one frame: the slopes S - S_ref to the three streams the loop needs,
 ``CM [S - S_ref]`` (the controller's, CL_filt), ``CM_full [S - S_ref]`` (CL_full) and the POL
-reconstructor's (paper Eq. 2-3), all in volts.
+reconstructor's (paper Sec. 3.2.1), all in volts.
 
 Every one of these matrices is M2C-like times the modal reconstructor pinv(IM), truncated at
 ``rcond``: its rows lie in the row space of pinv(IM), a subspace of k <= n_modes dimensions of
 the slope space. So the slopes are projected once onto an orthonormal basis Q (k, n_slopes) of
 that subspace, q = Q [S - S_ref], and each stream is (CM Q^T) q: the same numbers (to float32
-rounding) for 350 x 2224 + 3 x 349 x k multiply-adds per frame instead of 3 x 349 x 2224, which
-matters at 1 kHz. A matrix outside the subspace (a user's own CM) is applied directly instead.
+rounding) for k x 2224 + 3 x 349 x k multiply-adds per frame (k <= 350) instead of
+3 x 349 x 2224, which matters at 1 kHz. A matrix outside the subspace (a user's own CM) is
+applied directly instead.
 """
 from __future__ import annotations
 
