@@ -357,14 +357,12 @@ def build_campaign_products(campaign: Campaign, out: Path, manifest: dict) -> No
     xlabel = r"separation [$\lambda/D$]"
     figures.contrast_curves(curves, out / "contrast_curves", xlabel=xlabel)
     sep_all = next(iter(gains.values()))[0]
-    same_axis = all(np.array_equal(s, sep_all) for s, _ in gains.values())
-    if same_axis:
-        figures.contrast_gain(sep_all, {k: g for k, (_, g) in gains.items()}, out / "contrast_gains",
-                              xlabel=xlabel, mark_at=3.0)
-    else:
+    if all(np.array_equal(s, sep_all) for s, _ in gains.values()):
+        grid, on_grid = sep_all, {k: g for k, (_, g) in gains.items()}
+    else:  # datasets with other separations: one shared axis, NaN outside each one's range
         grid = np.unique(np.concatenate([s for s, _ in gains.values()]))
-        figures.contrast_gain(grid, {k: np.interp(grid, s, g, left=np.nan, right=np.nan)
-                                     for k, (s, g) in gains.items()}, out / "contrast_gains", xlabel=xlabel, mark_at=3.0)
+        on_grid = {k: np.interp(grid, s, g, left=np.nan, right=np.nan) for k, (s, g) in gains.items()}
+    figures.contrast_gain(grid, on_grid, out / "contrast_gains", xlabel=xlabel, mark_at=3.0)
     figures.rms_histograms(filt, full, out / "rms_histograms")
     _campaign_timeseries(series, out / "rms_timeseries")
     if psd:

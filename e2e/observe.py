@@ -33,7 +33,7 @@ from .io import StreamingCube, atomic_write_hdul, atomic_write_json
 from .loop import ClosedLoop
 from .rng import rng_for
 from .science import ScienceCamera, segment_schedule, snapshot_times_s
-from .simulate import make_loop, stream_statistics, part_ratios, settled, telemetry_header
+from .simulate import make_loop, part_ratios, settle_frames, settled, stream_statistics, telemetry_header
 from .system import AOSystem, build_system
 from .telemetry import Telemetry
 from .telescope import KECK_DIAMETER_M
@@ -100,9 +100,9 @@ class Observation:
         self.system.calibration.s_ref = self.system.wfs.measure(
             reference_opd(cfg, self.system, self.camera).reshape(self.system.n, self.system.n))
         frames = self.n_total_frames * self.n_ao + cfg.predictor.training_frames + 1000
-        settle = int(round(cfg.loop.settle_s * cfg.wfs.frame_rate_hz))
+        self.settle_frames = settle_frames(cfg)
         self.predictor = make_controller(cfg.predictor, self.system.dm.actuator_ij, cfg.wfs.frame_rate_hz,
-                                         skip_frames=settle)
+                                         skip_frames=self.settle_frames)
         self.predictor_cm = self.system.calibration.command_matrix(cfg.predictor, self.system.dm, KECK_DIAMETER_M)
         self.loop: ClosedLoop = make_loop(cfg, frames / cfg.wfs.frame_rate_hz, self.system,
                                           pol_controller=cfg.predictor)
@@ -248,10 +248,9 @@ class Observation:
         if cam.coronagraph:
             write("transmission.fits", cam.transmission_curve())
         stats = {}
-        settle = int(round(self.cfg.loop.settle_s * self.cfg.wfs.frame_rate_hz))
         for name, half in halves.items():
             n = half.telemetry.filled
-            stats[name] = stream_statistics(half.telemetry.scalars, settled(np.ones(n, bool), settle))
+            stats[name] = stream_statistics(half.telemetry.scalars, settled(np.ones(n, bool), self.settle_frames))
         summary = {
             "band": self.cfg.science.band,
             "wavelength_m": cam.band.wavelength_m,

@@ -169,8 +169,8 @@ class FastModulatedPyramid:
             u[None, :] + mx[:, None], du))).astype(np.complex64)  # (steps, n): along u_x
         self._x_factors_by_my = [x_factors[self._step_my == a] for a in range(len(self._my_values))]
         self._norm = np.float32(1.0 / (float(n) ** 4 * len(mx)))
-        self._starts, self._run = _runs(self.keep)
-        self._starts_fft = (n - self.n_out) // 2 + self._starts  # kept runs in the FFT plane
+        starts, self._run = _runs(self.keep)
+        self._starts_fft = (n - self.n_out) // 2 + starts  # kept runs in the FFT plane
 
     def _build_buffers(self) -> None:
         """The transforms, all along rows (contiguous): (1) the pupil rows -> A[y, u_x];

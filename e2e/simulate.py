@@ -43,6 +43,12 @@ def make_loop(cfg: Config, duration_s: float, system: AOSystem | None = None,
                       rng_for(cfg.seed, "wfs_noise") if noisy else None, pol_controller.lag, pol_cm)
 
 
+def settle_frames(cfg: Config) -> int:
+    """Frames of the loop's closing transient (``loop.settle_s``): left out of the statistics and
+    of a predictor's training."""
+    return int(round(cfg.loop.settle_s * cfg.wfs.frame_rate_hz))
+
+
 def telemetry_header(cfg: Config, system: AOSystem, controller_name: str) -> dict:
     return {
         "FRAMERAT": (cfg.wfs.frame_rate_hz, "AO frame rate (Hz)"),
@@ -108,9 +114,10 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
     t0 = time.perf_counter()
     system = build_system(cfg)
     ij, rate = system.dm.actuator_ij, cfg.wfs.frame_rate_hz
-    settle = int(round(cfg.loop.settle_s * cfg.wfs.frame_rate_hz))
+    settle = settle_frames(cfg)
     controller = make_controller(cfg.controller, ij, rate, n_frames, skip_frames=settle)
     predicting = cfg.predictor if with_predictor else (cfg.controller if cfg.controller.kind != "integrator" else None)
+    controller_name = predicting.kind if predicting else "integrator"
     loop = make_loop(cfg, seconds, system, controller, pol_controller=predicting)
     swap = None
     if with_predictor:
@@ -118,7 +125,7 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
         loop.listeners.append(trainee)
         swap = (trainee, system.calibration.command_matrix(cfg.predictor, system.dm, KECK_DIAMETER_M))
     telemetry = Telemetry(n_frames, system.dm.num_actuators, cfg.loop.save_vectors, cfg.loop.vector_decimation,
-                          telemetry_header(cfg, system, (predicting.kind if predicting else "integrator")))
+                          telemetry_header(cfg, system, controller_name))
     predictor_object = swap[0] if swap else controller
 
     def maybe_swap(lp: ClosedLoop) -> None:
@@ -136,7 +143,7 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
         "seconds": seconds,
         "frames_per_second": n_frames / (t2 - t1),
         "setup_seconds": t1 - t0,
-        "controller": predicting.kind if predicting else "integrator",
+        "controller": controller_name,
         "settle_frames": settle,
         "seed": cfg.seed,
         "guide_star_mag_h": cfg.wfs.guide_star_mag_h,

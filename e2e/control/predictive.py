@@ -23,6 +23,7 @@ cancels it is ``V_pred = V(t-1) - r_pred``, used in the same laws.
 from __future__ import annotations
 
 import logging
+import time
 
 import numpy as np
 
@@ -94,8 +95,6 @@ class PredictiveController:
 
     def fit(self) -> None:
         """Fit EOF (Eq. 4) on the latest ``training_frames`` stored frames and enable it."""
-        import time
-
         t0 = time.perf_counter()
         self.predictor.fit(self.buffer.latest())
         self.fit_seconds.append(time.perf_counter() - t0)
