@@ -1,20 +1,31 @@
 """Calibration as on the Keck RTC: push-pull interaction matrix on Zernike modes, the full command
-matrix ``CM_full`` and the controller's ``CM`` (number of modes, LO/HO modal gains in Fourier space).
+matrix ``CM_full`` and the controller's ``CM`` (number of modes, LO/HO modal gains).
 
 - Modes: Zernike modes (Noll order, tip first) defined on the circular 10.95 m aperture, as at
   Keck, fitted by the DM (least squares over the circle): ``M2C`` (volts per nm RMS of mode).
 - Interaction matrix ``IM`` (slopes per nm of mode), push-pull of +-``poke_nm``, noise-free.
 - ``CM_full = M2C pinv(IM)``: slopes -> volts, with every calibrated mode.
-- ``CM = P_N G_F CM_full``: the Fourier-space modal gains ``G_F`` (lo_gain below cutoff_lod,
-  ho_gain above, on the actuator grid) and then ``P_N``, which keeps the first N modes of the
-  decomposition on all calibrated modes, "modal gains applied in Fourier space, then the number of modes defined in Zernike
-  modes before calculating the voltage map" (paper, Sec. 3.1).
+- ``CM = M2C_N G_N [pinv(IM)]_N``: the first N modes of the modal reconstruction, each with its
+  modal gain. The paper applies the LO/HO gains "in Fourier space" (LO gain below the cut-off
+  frequency CoF, HO gain above) and then keeps N Zernike modes (Sec. 3.1). Here each mode is
+  low or high order by its spatial frequency, the median of its power spectrum
+  (:func:`mode_frequency_lod`; about 0.4 x radial order + 0.6): ``lo_gain`` at or below the
+  CoF, ``ho_gain`` above (with CoF = 5, radial orders up to 10, the first 64 modes, are LO;
+  with CoF = 3, orders up to 5). A diagonal in the basis of the reconstruction keeps ``CM IM``
+  positive: its nonzero eigenvalues are those of ``G_N^(1/2) [pinv(IM) IM]_NN G_N^(1/2)``, a
+  symmetric matrix with eigenvalues in [0, max g], so the leaky integrator is stable for every
+  gain setting with which it is stable at unit modal gain (``e2e.stability``, tested). The
+  paper's literal reading, the Fourier step filter on the voltage map, is
+  :func:`fourier_gain_operator` (kept for comparison): with HO gain 0 it makes ``CM IM`` lose
+  positivity and the loop unstable (tests/test_stability.py). With a diagonal, "gains then N
+  modes" and "N modes then gains" are the same matrix.
 
 ``CM x [S - S_ref]`` is then the residual in volts: the DM command whose OPD reproduces the
 residual; the integrator of Eq. 1 subtracts it.
 
-The interaction matrix, the mode commands and the reference are cached on disk, keyed by a hash
-of everything that produced them: the configuration and the code (``CALIBRATION_CODE``).
+The interaction matrix, the mode commands, the modes' frequencies and the reference are cached on
+disk, keyed by a hash of everything that produced them: the configuration and the code
+(``CALIBRATION_CODE``).
 """
 from __future__ import annotations
 
@@ -52,10 +63,35 @@ def zernike_modes(pupil_grid: hcipy.Grid, num_modes: int, diameter_m: float) -> 
     return np.asarray(basis.transformation_matrix, dtype=float)
 
 
+def mode_frequency_lod(modes: np.ndarray, n: int, pad: int = 4, step_lod: float = 0.05) -> np.ndarray:
+    """Spatial frequency of each mode (cycles per pupil = lambda/D): the median of its power
+    spectrum, from its ``pad`` x zero-padded FFT on the n x n pupil grid (``modes``: (n*n,
+    n_modes)). For Zernike radial order n it is about 0.4 n + 0.6 (tip/tilt 1.0, order 10
+    4.7, order 11 5.2)."""
+    size = pad * n
+    f = np.fft.fftfreq(size) * n  # the pupil spans n pixels
+    fr = np.hypot(f[:, None], np.fft.rfftfreq(size)[None, :] * n)
+    weight = np.ones_like(fr)
+    weight[:, 1:(size + 1) // 2] = 2.0  # rfft: the columns 0 < k < size/2 stand for +k and -k
+    order = np.argsort(fr.ravel())
+    radius = fr.ravel()[order]
+    out = np.empty(modes.shape[1])
+    for start in range(0, modes.shape[1], 32):
+        chunk = modes[:, start:start + 32].T.reshape(-1, n, n)
+        power = (np.abs(np.fft.rfft2(chunk, s=(size, size))) ** 2 * weight).reshape(len(chunk), -1)[:, order]
+        cumulative = np.cumsum(power, axis=1)
+        half = np.argmax(cumulative >= 0.5 * cumulative[:, -1:], axis=1)
+        out[start:start + len(chunk)] = radius[half]
+    return out
+
+
 def fourier_gain_operator(actuator_ij: np.ndarray, actuators_across: int, pitch_m: float, diameter_m: float,
                           cutoff_lod: float, lo_gain: float, ho_gain: float, pad: int = 4) -> np.ndarray:
     """Linear operator (m, m) applying ``lo_gain`` to spatial frequencies below ``cutoff_lod``
-    (lambda/D) and ``ho_gain`` above, on commands of the actuator grid (zero-padded FFT)."""
+    (lambda/D) and ``ho_gain`` above, on commands of the actuator grid (zero-padded FFT): the
+    paper's literal Fourier-space gains on the voltage map. Not used by the controller (its CM IM
+    is not positive for HO gain 0, see the module docstring); kept as the reference of the
+    stability test."""
     n = actuators_across * pad
     m = len(actuator_ij)
     maps = np.zeros((m, n, n))
@@ -76,22 +112,26 @@ class Calibration:
     reconstructor: np.ndarray  # (n_modes, n_slopes) nm of each mode per slope: pinv(IM)
     s_ref: np.ndarray  # (n_slopes,) reference slopes
     key: str
+    mode_frequency_lod: np.ndarray  # (n_modes,) spatial frequency of each mode (lambda/D)
 
     @cached_property
     def cm_full(self) -> np.ndarray:
         """CM_full (m, n_slopes): slopes -> volts with every calibrated mode, M2C pinv(IM)."""
         return self.m2c @ self.reconstructor
 
-    def command_matrix(self, ctrl: ControllerConfig, dm: DeformableMirror, diameter_m: float,
-                       modal_gains: bool = True) -> np.ndarray:
-        """The controller's CM (m, n_slopes): the first N modes of the modal reconstruction, then
-        the Fourier modal gains on the voltage map (unit gains if ``modal_gains`` is False)."""
+    def modal_gains(self, ctrl: ControllerConfig) -> np.ndarray:
+        """Gain of each calibrated mode: ``lo_gain`` if its spatial frequency is at or below
+        ``cutoff_lod``, ``ho_gain`` above."""
+        return np.where(self.mode_frequency_lod <= ctrl.cutoff_lod, ctrl.lo_gain, ctrl.ho_gain)
+
+    def command_matrix(self, ctrl: ControllerConfig, modal_gains: bool = True) -> np.ndarray:
+        """The controller's CM (m, n_slopes): the first N modes of the modal reconstruction, each
+        with its modal gain (unit gains if ``modal_gains`` is False)."""
         n_modes = min(ctrl.num_modes, self.m2c.shape[1])
-        cm = self.m2c[:, :n_modes] @ self.reconstructor[:n_modes]
+        rows = self.reconstructor[:n_modes]
         if modal_gains:
-            cm = fourier_gain_operator(dm.actuator_ij, dm.cfg.actuators_across, dm.cfg.pitch_m, diameter_m,
-                                       ctrl.cutoff_lod, ctrl.lo_gain, ctrl.ho_gain) @ cm
-        return cm.astype(np.float32)
+            rows = self.modal_gains(ctrl)[:n_modes, None] * rows
+        return (self.m2c[:, :n_modes] @ rows).astype(np.float32)
 
 
 CALIBRATION_CODE = ("calibration.py", "pywfs.py", "_kernels.py", "fft.py", "dm.py", "telescope.py")
@@ -125,7 +165,8 @@ def calibrate(wfs: PyramidWFS, dm: DeformableMirror, pupil_grid: hcipy.Grid, dia
     if cfg.cache and path.exists():
         try:
             with np.load(path) as data:
-                cal = Calibration(data["m2c"], data["im"], data["reconstructor"], data["s_ref"], key)
+                cal = Calibration(data["m2c"], data["im"], data["reconstructor"], data["s_ref"], key,
+                                  data["mode_frequency_lod"])
             log.debug("calibration loaded from %s", path)
             return cal
         except (OSError, KeyError, ValueError):
@@ -133,7 +174,8 @@ def calibrate(wfs: PyramidWFS, dm: DeformableMirror, pupil_grid: hcipy.Grid, dia
     cal = _measure(wfs, dm, pupil_grid, diameter_m, cfg, reference_opd_m, key)
     if cfg.cache:
         try:
-            atomic_write_npz(path, m2c=cal.m2c, im=cal.im, reconstructor=cal.reconstructor, s_ref=cal.s_ref)
+            atomic_write_npz(path, m2c=cal.m2c, im=cal.im, reconstructor=cal.reconstructor, s_ref=cal.s_ref,
+                             mode_frequency_lod=cal.mode_frequency_lod)
         except OSError as exc:
             log.warning("cannot write the calibration cache %s: %s", path, exc)
     return cal
@@ -156,4 +198,4 @@ def _measure(wfs: PyramidWFS, dm: DeformableMirror, pupil_grid: hcipy.Grid, diam
     # (minus the DM-correctable part of the NIRC2 NCPA), as the RTC's reference slopes encode it
     reference = zero if reference_opd_m is None else np.asarray(reference_opd_m).reshape(n, n)
     s_ref = wfs.measure(reference)
-    return Calibration(m2c, im, reconstructor, s_ref, key)
+    return Calibration(m2c, im, reconstructor, s_ref, key, mode_frequency_lod(modes, n))

@@ -38,7 +38,8 @@ from .io import atomic_path, atomic_write_json
 log = logging.getLogger(__name__)
 
 SUMMARY_COLUMNS = ("dataset", "filt_median_ratio", "filt_std_ratio", "full_median_ratio", "full_std_ratio",
-                   "contrast_gain_3lod", "gain", "mixing", "ho_gain", "cutoff_lod", "order")
+                   "ref_median_ratio", "ref_std_ratio", "contrast_gain_3lod", "gain", "mixing", "ho_gain",
+                   "cutoff_lod", "order", "integrator_ho_gain", "integrator_cutoff_lod")
 CONTRAST_COLUMNS = ("sep_lod", "sep_arcsec", "noise_integrator", "noise_predictor", "contrast_integrator",
                     "contrast_predictor", "gain")
 PACKAGES = ("numpy", "scipy", "hcipy", "vip_hci", "astropy", "pydantic", "dask", "distributed", "numba", "pyfftw",
@@ -158,10 +159,11 @@ def summary_row(name: str, cfg, table1: dict, gain_3lod) -> dict:
     """One row of summary.csv: the paper's Table 1 columns for a dataset."""
     p = cfg.predictor
     row = {"dataset": name}
-    for key in SUMMARY_COLUMNS[1:5]:
+    for key in SUMMARY_COLUMNS[1:7]:
         row[key] = table1.get(key)
     row["contrast_gain_3lod"] = table1.get("contrast_gain_3lod", gain_3lod)
-    row.update(gain=p.gain, mixing=p.mixing, ho_gain=p.ho_gain, cutoff_lod=p.cutoff_lod, order=p.order)
+    row.update(gain=p.gain, mixing=p.mixing, ho_gain=p.ho_gain, cutoff_lod=p.cutoff_lod, order=p.order,
+               integrator_ho_gain=cfg.controller.ho_gain, integrator_cutoff_lod=cfg.controller.cutoff_lod)
     return row
 
 

@@ -71,8 +71,8 @@ def cmd_simulate(args) -> int:
             print(f"The {s['controller']} predictor was not trained within the run: only its integrator ran.")
         else:
             print(f"{s['controller']} on from frame {s['switch_frame']}: integrator / predictor median "
-                  f"CL_filt {r['filt_median_ratio']:.3f}, CL_full {r['full_median_ratio']:.3f}, true "
-                  f"residual {r['residual_median_ratio']:.3f}.")
+                  f"CL_filt {r['filt_median_ratio']:.3f}, CL_full {r['full_median_ratio']:.3f}, CL_ref "
+                  f"{r['ref_median_ratio']:.3f}, true residual {r['residual_median_ratio']:.3f}.")
     return 0
 
 
@@ -87,7 +87,7 @@ def cmd_observe(args) -> int:
     print(f"{s['n_frames']['integrator']} + {s['n_frames']['predictor']} frames in {s['band']} "
           f"({s['rotation_deg']['integrator']:.1f} + {s['rotation_deg']['predictor']:.1f} deg of rotation) in "
           f"{s['wall_seconds']:.0f} s; integrator / predictor median CL_filt {r['filt_median_ratio']:.3f}, "
-          f"CL_full {r['full_median_ratio']:.3f}. Wrote {out}.")
+          f"CL_full {r['full_median_ratio']:.3f}, CL_ref {r['ref_median_ratio']:.3f}. Wrote {out}.")
     return 0
 
 

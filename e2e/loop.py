@@ -43,11 +43,17 @@ class ClosedLoop:
 
     Attributes after a step: ``residual_opd_m`` (the frame's true residual OPD on the full pupil
     grid, m), ``residual_v`` (CM x [S - S_ref]), ``pol_v``, ``command_v``.
+
+    Streams of ``last`` (RMS over actuators, nm of OPD): ``cl_filt_nm`` through the controller's
+    CM (it changes at a swap), ``cl_full_nm`` through CM_full, and ``cl_ref_nm`` through one
+    reference CM that stays the same for the whole run (``reference_cm``, default the POL
+    reconstructor: the controlled modes at unit modal gains), so that two controllers with
+    different modal gains are compared like with like; ``dm_rms_v`` the RMS DM command (V).
     """
 
     def __init__(self, system: AOSystem, atmosphere: Atmosphere, vibrations: Vibrations, controller: Controller,
                  noise_rng: np.random.Generator | None, pol_lag_frames: float | None = None,
-                 pol_cm: np.ndarray | None = None):
+                 pol_cm: np.ndarray | None = None, reference_cm: np.ndarray | None = None):
         cfg = system.config
         self.system = system
         self.atmosphere = atmosphere
@@ -70,6 +76,11 @@ class ClosedLoop:
         self._k_h = 2 * np.pi / cfg.wfs.wavelength_m
         self._v2um = cfg.dm.volts_to_opd_um
         self._pol_cm = system.cm if pol_cm is None else pol_cm
+        # CL_ref: one reference CM for every controller of the run; when it is the POL
+        # reconstructor (unit modal gains), its stream is the POL residual, computed anyway
+        ref = self._pol_cm if reference_cm is None else reference_cm
+        self._ref_is_pol = ref is self._pol_cm or np.array_equal(ref, self._pol_cm)
+        self._ref_cm = None if self._ref_is_pol else ref
         self._slope_basis = row_space_basis(system.calibration.reconstructor)
         self.set_command_matrix(system.cm)
         self.listeners: list = []  # predictors in training: they see every frame's r and POL
@@ -86,7 +97,8 @@ class ClosedLoop:
     def set_command_matrix(self, cm: np.ndarray) -> None:
         """The controller's CM (e.g. the predictor's modal gains after a swap); CM_full and the
         POL reconstructor stay. One stacked reconstruction per frame gives all three."""
-        self.reconstruction = StackedReconstruction(self._slope_basis, [cm, self.system.cm_full, self._pol_cm])
+        matrices = [cm, self.system.cm_full, self._pol_cm] + ([] if self._ref_is_pol else [self._ref_cm])
+        self.reconstruction = StackedReconstruction(self._slope_basis, matrices)
 
     def set_controller(self, controller: Controller, cm: np.ndarray | None = None) -> None:
         """Swap the controller in the middle of a run, as done on sky (and its CM if given)."""
@@ -130,7 +142,8 @@ class ClosedLoop:
         sup = self.system.support
         self._wfs_opd.ravel()[sup] = residual
         slopes = self.system.wfs.measure(self._wfs_opd, self.noise_rng)
-        r, r_full, r_pol = self.reconstruction(slopes - self._s_ref)
+        r, r_full, r_pol, *extra = self.reconstruction(slopes - self._s_ref)
+        r_ref = r_pol if self._ref_is_pol else extra[0]
         pol = pol_commands(r_pol, self.history, self.pol_lag_frames)
         for listener in self.listeners:
             listener.observe(r, pol)
@@ -146,6 +159,8 @@ class ClosedLoop:
             time_s=t,
             cl_filt_nm=float(np.sqrt(r @ r / r.size)) * self._v2um * 1e3,
             cl_full_nm=float(np.sqrt(r_full @ r_full / r_full.size)) * self._v2um * 1e3,
+            cl_ref_nm=float(np.sqrt(r_ref @ r_ref / r_ref.size)) * self._v2um * 1e3,
+            dm_rms_v=float(np.sqrt(command @ command / command.size)),
             residual_nm=res_rms * 1e9,
             strehl_h=float(np.exp(-(self._k_h * res_rms) ** 2)),
             r0_m=self.atmosphere.seeing(t),

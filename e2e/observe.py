@@ -103,7 +103,7 @@ class Observation:
         self.settle_frames = settle_frames(cfg)
         self.predictor = make_controller(cfg.predictor, self.system.dm.actuator_ij, cfg.wfs.frame_rate_hz,
                                          skip_frames=self.settle_frames)
-        self.predictor_cm = self.system.calibration.command_matrix(cfg.predictor, self.system.dm, KECK_DIAMETER_M)
+        self.predictor_cm = self.system.calibration.command_matrix(cfg.predictor)
         self.loop: ClosedLoop = make_loop(cfg, frames / cfg.wfs.frame_rate_hz, self.system,
                                           pol_controller=cfg.predictor)
         self.loop.listeners.append(self.predictor)

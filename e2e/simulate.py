@@ -29,18 +29,19 @@ def make_loop(cfg: Config, duration_s: float, system: AOSystem | None = None,
     """A ready closed loop for ``cfg``: system (built if not given), atmosphere for ``duration_s``,
     vibrations, noise, and the leaky integrator unless another controller is given. The POL is
     reconstructed for ``pol_controller`` (default ``[controller]``): its lag, its number of modes
-    and, if its ``pol_modal_gains``, its modal gains."""
+    and, if its ``pol_modal_gains``, its modal gains. CL_ref, the residual through one CM for
+    the whole run, uses ``[controller]``'s modes at unit modal gains."""
     system = system or build_system(cfg)
     pol_controller = pol_controller or cfg.controller
-    pol_cm = system.calibration.command_matrix(pol_controller, system.dm, KECK_DIAMETER_M,
-                                               modal_gains=pol_controller.pol_modal_gains)
+    pol_cm = system.calibration.command_matrix(pol_controller, modal_gains=pol_controller.pol_modal_gains)
     atmosphere = Atmosphere(cfg.atmosphere, system.n, KECK_DIAMETER_M, duration_s, rng_for(cfg.seed, "atmosphere"))
     vibrations = Vibrations(cfg.vibration, np.asarray(system.grid.x), np.asarray(system.grid.y),
                             rng_for(cfg.seed, "vibration"))
     controller = controller or LeakyIntegrator(cfg.controller.gain, cfg.controller.leak)
     noisy = cfg.wfs.photon_noise or cfg.wfs.read_noise_e > 0
+    reference_cm = system.calibration.command_matrix(cfg.controller, modal_gains=False)
     return ClosedLoop(system, atmosphere, vibrations, controller,
-                      rng_for(cfg.seed, "wfs_noise") if noisy else None, pol_controller.lag, pol_cm)
+                      rng_for(cfg.seed, "wfs_noise") if noisy else None, pol_controller.lag, pol_cm, reference_cm)
 
 
 def settle_frames(cfg: Config) -> int:
@@ -65,7 +66,7 @@ def telemetry_header(cfg: Config, system: AOSystem, controller_name: str) -> dic
 def stream_statistics(scalars: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, float]:
     """Medians and standard deviations of the RMS streams over the frames of ``mask``."""
     out = {"n_frames": int(mask.sum())}
-    for name in ("cl_filt_nm", "cl_full_nm", "residual_nm", "strehl_h"):
+    for name in ("cl_filt_nm", "cl_full_nm", "cl_ref_nm", "residual_nm", "strehl_h", "dm_rms_v"):
         values = scalars[name][mask]
         out[f"{name}_median"] = float(np.median(values)) if values.size else None
         out[f"{name}_std"] = float(np.std(values)) if values.size else None
@@ -83,9 +84,10 @@ def settled(mask: np.ndarray, settle_frames: int) -> np.ndarray:
 
 def part_ratios(integrator: dict, predictor: dict) -> dict[str, float | None]:
     """Integrator over predictor: medians and standard deviations of CL_filt and CL_full (the
-    columns of the paper's Table 1), and of the true residual."""
+    columns of the paper's Table 1), of CL_ref (one CM for both) and of the true residual."""
     out = {}
-    for name, key in (("filt", "cl_filt_nm"), ("full", "cl_full_nm"), ("residual", "residual_nm")):
+    for name, key in (("filt", "cl_filt_nm"), ("full", "cl_full_nm"), ("ref", "cl_ref_nm"),
+                      ("residual", "residual_nm")):
         for stat in ("median", "std"):
             a, b = integrator.get(f"{key}_{stat}"), predictor.get(f"{key}_{stat}")
             out[f"{name}_{stat}_ratio"] = (a / b) if a is not None and b else None
@@ -123,7 +125,7 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
     if with_predictor:
         trainee = make_controller(cfg.predictor, ij, rate, n_frames, skip_frames=settle)
         loop.listeners.append(trainee)
-        swap = (trainee, system.calibration.command_matrix(cfg.predictor, system.dm, KECK_DIAMETER_M))
+        swap = (trainee, system.calibration.command_matrix(cfg.predictor))
     telemetry = Telemetry(n_frames, system.dm.num_actuators, cfg.loop.save_vectors, cfg.loop.vector_decimation,
                           telemetry_header(cfg, system, controller_name))
     predictor_object = swap[0] if swap else controller

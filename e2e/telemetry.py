@@ -14,6 +14,8 @@ SCALAR_STREAMS = {
     "time_s": ("s", np.float64, "time of the frame (centre of the WFS integration)"),
     "cl_filt_nm": ("nm", np.float32, "RMS over actuators of CM x [S - S_ref] x 0.6"),
     "cl_full_nm": ("nm", np.float32, "RMS over actuators of CM_full x [S - S_ref] x 0.6"),
+    "cl_ref_nm": ("nm", np.float32, "RMS over actuators of CM_ref x [S - S_ref] x 0.6 (one CM for the run)"),
+    "dm_rms_v": ("V", np.float32, "RMS over actuators of the DM command"),
     "residual_nm": ("nm", np.float32, "true residual OPD RMS over the pupil, piston removed"),
     "strehl_h": ("", np.float32, "H-band Strehl of the true residual, exp(-sigma^2)"),
     "r0_m": ("m", np.float32, "r0 at 500 nm"),

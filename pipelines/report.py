@@ -134,8 +134,10 @@ def controller_rows(tel: io.Telemetry, half: str) -> np.ndarray:
 def _telemetry(tele: dict[str, io.Telemetry], out: Path, figdir: Path, gain_3lod: float) -> dict:
     rows = {h: controller_rows(t, h) for h, t in tele.items()}
     col = lambda h, name: tele[h].streams[name][rows[h]]
+    has_ref = all("cl_ref_nm" in t.streams for t in tele.values())  # simulated telemetry has CL_ref
+    ref = (col("integrator", "cl_ref_nm"), col("predictor", "cl_ref_nm")) if has_ref else (None, None)
     ratios = telemetry.table1_ratios(col("integrator", "cl_filt_nm"), col("predictor", "cl_filt_nm"),
-                                     col("integrator", "cl_full_nm"), col("predictor", "cl_full_nm"))
+                                     col("integrator", "cl_full_nm"), col("predictor", "cl_full_nm"), *ref)
     ratios["contrast_gain_3lod"] = gain_3lod
     io.write_json(out / "table1.json", ratios)
     io.write_csv(out / "table1.csv", {k: [v] for k, v in ratios.items()})

@@ -78,15 +78,21 @@ def ratio_of_stds(integrator: np.ndarray, predictor: np.ndarray) -> float:
 
 
 def table1_ratios(filt_int: np.ndarray, filt_pred: np.ndarray, full_int: np.ndarray,
-                  full_pred: np.ndarray) -> dict[str, float]:
-    """The measured-performance columns of the paper's Table 1 (CL_filt and CL_full RMS, nm).
+                  full_pred: np.ndarray, ref_int: np.ndarray | None = None,
+                  ref_pred: np.ndarray | None = None) -> dict[str, float]:
+    """The measured-performance columns of the paper's Table 1 (CL_filt and CL_full RMS, nm),
+    and, when given, the same of CL_ref (both controllers through one reference CM).
 
-    Keys: ``filt_median_ratio``, ``filt_std_ratio``, ``full_median_ratio``, ``full_std_ratio``.
+    Keys: ``filt_median_ratio``, ``filt_std_ratio``, ``full_median_ratio``, ``full_std_ratio``
+    (and ``ref_median_ratio``, ``ref_std_ratio``).
     """
-    return {"filt_median_ratio": ratio_of_medians(filt_int, filt_pred),
-            "filt_std_ratio": ratio_of_stds(filt_int, filt_pred),
-            "full_median_ratio": ratio_of_medians(full_int, full_pred),
-            "full_std_ratio": ratio_of_stds(full_int, full_pred)}
+    out = {"filt_median_ratio": ratio_of_medians(filt_int, filt_pred),
+           "filt_std_ratio": ratio_of_stds(filt_int, filt_pred),
+           "full_median_ratio": ratio_of_medians(full_int, full_pred),
+           "full_std_ratio": ratio_of_stds(full_int, full_pred)}
+    if ref_int is not None and ref_pred is not None:
+        out.update(ref_median_ratio=ratio_of_medians(ref_int, ref_pred), ref_std_ratio=ratio_of_stds(ref_int, ref_pred))
+    return out
 
 
 def table1_from_streams(streams: dict[str, np.ndarray]) -> dict[str, float]:

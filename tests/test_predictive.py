@@ -135,7 +135,8 @@ def test_swap_in_the_middle_of_a_run_changes_the_command_matrix():
     for _ in range(50):
         loop.step()
     before = loop.reconstruction.effective_matrix
-    other = system.calibration.command_matrix(cfg.controller.model_copy(update={"ho_gain": 0.0}), system.dm, 10.95)
+    # CoF 2 lambda/D: the tiny system's 30 modes (up to radial order 7) are then partly HO
+    other = system.calibration.command_matrix(cfg.controller.model_copy(update={"ho_gain": 0.0, "cutoff_lod": 2.0}))
     loop.set_controller(LeakyIntegrator(0.2, 0.99), other)
     for _ in range(50):
         loop.step()
@@ -143,7 +144,7 @@ def test_swap_in_the_middle_of_a_run_changes_the_command_matrix():
     after = loop.reconstruction.effective_matrix
     m = system.dm.num_actuators
     assert not np.allclose(after[:m], before[:m])
-    np.testing.assert_array_equal(after[m:], before[m:])  # CM_full and the POL CM stay
+    np.testing.assert_array_equal(after[m:], before[m:])  # CM_full, the POL and reference CMs stay
 
 
 @pytest.mark.parametrize("bad", [

@@ -13,7 +13,7 @@ def test_reconstruction_through_the_subspace_equals_the_direct_products(rng):
     basis = row_space_basis(cal.reconstructor)
     k = basis.shape[0]
     np.testing.assert_allclose(basis @ basis.T, np.eye(k), atol=1e-10)
-    pol_cm = system.calibration.command_matrix(system.config.controller, system.dm, 10.95, modal_gains=False)
+    pol_cm = system.calibration.command_matrix(system.config.controller, modal_gains=False)
     matrices = [system.cm, system.cm_full, pol_cm]
     rec = StackedReconstruction(basis, matrices)
     assert rec.through_subspace

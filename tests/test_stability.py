@@ -1,0 +1,120 @@
+"""The loop as a linear system: the model against the loop as it runs, and a spectral radius below
+1 for every controller setting of the shipped configs (e2e.stability)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import tiny_dict
+from e2e.calibration import fourier_gain_operator
+from e2e.config import config_from_dict, load_config
+from e2e.config.campaign import load_campaign
+from e2e.simulate import make_loop
+from e2e.stability import loop_matrix, loop_spectral_radius, zonal_interaction_matrix
+from e2e.system import build_system
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+class NoTurbulence:
+    seeing = staticmethod(lambda t: 1.0)
+
+    def __init__(self, n):
+        self.n = n
+
+    def opd_m(self, t):
+        return np.zeros((self.n, self.n))
+
+
+@pytest.mark.parametrize("delay", [1.0, 1.7, 2.4])
+def test_linear_model_predicts_the_loop_as_it_runs(delay):
+    """Noise-free, no turbulence, a kick of 1 nm per mode on the DM: the commands of the real
+    loop (PyWFS, reconstruction, sub-frame delay, integrator) follow x(t+1) = A x(t) of the linear
+    model to 2e-3 of the kick (measured 3e-4 to 6e-4, the PyWFS's nonlinearity: it grows with
+    the kick); the model with the delay off by 0.3 frame misses by ten times more."""
+    cfg = config_from_dict(tiny_dict(wfs={"photon_noise": False, "read_noise_e": 0.0},
+                                     controller={"ho_gain": 0.2, "cutoff_lod": 2.0},
+                                     loop={"delay_frames": delay}))
+    system = build_system(cfg)
+    d = zonal_interaction_matrix(system.wfs, system.dm)
+    loop = make_loop(cfg, 1.0, system)
+    loop.atmosphere = NoTurbulence(system.n)
+    kick = system.calibration.m2c[:, :30] @ np.random.default_rng(1).standard_normal(30) * 1.0
+    loop.history.append(kick.astype(np.float32))
+    g, k, m = cfg.controller.gain, cfg.controller.leak, system.dm.num_actuators
+    models = {"true": loop_matrix(system.cm, d, g, k, delay), "wrong": loop_matrix(system.cm, d, g, k, delay + 0.3)}
+    lags = max(a.shape[0] for a in models.values()) // m
+    x0 = np.concatenate([loop.history.ago(i + 1) for i in range(lags)]).astype(float)
+    x = {name: x0[:a.shape[0]] for name, a in models.items()}
+    error = {name: 0.0 for name in models}
+    for _ in range(25):
+        loop.step()
+        for name, a in models.items():
+            x[name] = a @ x[name]
+            error[name] = max(error[name], np.linalg.norm(loop.command_v - x[name][:m]) / np.linalg.norm(kick))
+    assert error["true"] < 2e-3
+    assert error["wrong"] > 2e-2
+    assert np.linalg.norm(loop.command_v) < 0.2 * np.linalg.norm(kick)  # the loop did act on the kick
+
+
+def test_modal_gains_keep_cm_im_positive():
+    """HO gain 0 at CoF 2 on the tiny system: the eigenvalues of CM D (the loop gain of each
+    direction) are real and in [0, 1], as the modal diagonal guarantees (e2e.calibration)."""
+    cfg = config_from_dict(tiny_dict(wfs={"photon_noise": False, "read_noise_e": 0.0},
+                                     controller={"ho_gain": 0.0, "cutoff_lod": 2.0}))
+    system = build_system(cfg)
+    d = zonal_interaction_matrix(system.wfs, system.dm)
+    ev = np.linalg.eigvals(system.cm.astype(float) @ d)
+    assert ev.real.min() > -1e-3 and ev.real.max() < 1.0 + 1e-2 and np.abs(ev.imag).max() < 1e-2
+    assert np.sum(ev.real > 0.5) == np.sum(system.calibration.modal_gains(cfg.controller)[:30] > 0.5)
+
+
+def _cm_settings(path: Path) -> list:
+    """Every (CM section, integrator gain, leak) a config runs: [controller] and [predictor] (its
+    integrator before the swap) of the config or of each of its datasets."""
+    systems = [d.config for d in load_campaign(path).datasets] if "[[dataset]]" in path.read_text() \
+        else [load_config(path)]
+    out = []
+    for cfg in systems:
+        for ctrl in (cfg.controller, cfg.predictor):
+            if ctrl is not None:
+                out.append((ctrl.num_modes, ctrl.lo_gain, ctrl.ho_gain, ctrl.cutoff_lod, ctrl.gain, ctrl.leak))
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference_system():
+    """The reference Keck system (defaults) and its zonal interaction matrix."""
+    system = build_system(config_from_dict({}))
+    return system, zonal_interaction_matrix(system.wfs, system.dm)
+
+
+def test_every_config_setting_is_stable(reference_system):
+    """Spectral radius below 1 for every controller setting in configs/ (HO gain 0-0.4, CoF 3-5,
+    212-350 modes), on the reference system with the 1.7-frame delay."""
+    system, d = reference_system
+    settings = sorted({s for path in sorted(CONFIGS.glob("*.toml")) for s in _cm_settings(path)})
+    assert {s[2] for s in settings} >= {0.0, 0.4} and {s[3] for s in settings} >= {3.0, 5.0}
+    assert {s[0] for s in settings} >= {212, 300, 325}
+    base = system.config.controller
+    for n_modes, lo, ho, cof, gain, leak in settings:
+        ctrl = base.model_copy(update=dict(num_modes=n_modes, lo_gain=lo, ho_gain=ho, cutoff_lod=cof))
+        radius = loop_spectral_radius(system.calibration.command_matrix(ctrl), d, gain, leak,
+                                      system.config.loop.delay_frames)
+        assert radius < 1.0, (n_modes, lo, ho, cof, gain, leak, radius)
+
+
+def test_the_fourier_step_filter_with_ho_gain_0_is_unstable(reference_system):
+    """What the modal diagonal fixes: the paper's literal reading (step filter on the voltage map,
+    then the integrator of Table 1) has a spectral radius above 1 with HO gain 0."""
+    system, d = reference_system
+    dm = system.dm
+    ctrl = system.config.controller.model_copy(update=dict(ho_gain=0.0, cutoff_lod=5.0))
+    unit = system.calibration.command_matrix(ctrl, modal_gains=False).astype(float)
+    literal = fourier_gain_operator(dm.actuator_ij, 21, dm.cfg.pitch_m, 10.95, 5.0, 1.0, 0.0) @ unit
+    assert loop_spectral_radius(literal, d, 0.4, 0.99, 1.7) > 1.02
+    assert np.linalg.eigvals(literal @ d).real.min() < -0.05
+    ev = np.linalg.eigvals(system.calibration.command_matrix(ctrl).astype(float) @ d)
+    assert ev.real.min() > -1e-3 and ev.real.max() < 1.01
+    assert loop_spectral_radius(system.calibration.command_matrix(ctrl), d, 0.4, 0.99, 1.7) < 1.0
+    assert loop_spectral_radius(system.calibration.command_matrix(ctrl), d, 2.5, 0.99, 1.7) > 1.0  # too much gain
