@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def time_ours(cfg, system, n_frames: int) -> dict:
-    loop = make_loop(cfg, n_frames / cfg.wfs.frame_rate_hz + 0.5, system)
+    loop = make_loop(cfg, system)
     for _ in range(20):
         loop.step()
     times = []
@@ -130,7 +130,7 @@ def time_hcipy(cfg, system, n_frames: int) -> dict:
 
 
 def time_our_stages(cfg, system, n: int) -> dict:
-    loop = make_loop(cfg, 2.0, system)
+    loop = make_loop(cfg, system)
     wfs = system.wfs
     opd = np.zeros((system.n, system.n), dtype=np.float32)
     out = {}

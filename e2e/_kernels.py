@@ -119,13 +119,55 @@ def cubic_weights_into(frac, out):  # pragma: no cover - numba
 
 @njit(cache=True, fastmath=True)
 def add_layers(screens, row0, col0, frac_row, frac_col, weight, out):  # pragma: no cover - numba
-    """out += sum over layers of weight[l] x screen l shifted to (row0 + frac_row, col0 + frac_col)
-    (``cubic_shift_add`` for every layer in one call)."""
+    """out += sum over screens of weight[l] x screen l shifted to (row0 + frac_row, col0 + frac_col)
+    (``cubic_shift_add`` for every screen in one call; screens of weight 0 are skipped)."""
     wy, wx = np.empty(4), np.empty(4)
     for k in range(len(screens)):
+        if weight[k] == 0.0:
+            continue
         cubic_weights_into(frac_row[k], wy)
         cubic_weights_into(frac_col[k], wx)
         cubic_shift_add(screens[k], row0[k], col0[k], wy, wx, weight[k], out)
+
+
+@njit(cache=True)
+def frozen_geometry(t, period, velocity, layer_weight, shapes, fade_fraction, row0, col0, frac_row, frac_col,
+                    weight, index):  # pragma: no cover - numba
+    """Where each frozen screen is sampled at time t, for ``add_layers``: layer i's slots 2i and
+    2i + 1 hold its screens j = floor(t / period) and j + 1 (``index[i] = j``); the second fades
+    in over the last ``fade_fraction`` of the period, with weights cos and sin of pi u / 2. A
+    screen born at (j - fade_fraction) period is sampled at the offset -velocity x its age.
+    A layer of infinite period (no wind) keeps screen 0 at the origin."""
+    for i in range(period.size):
+        p = period[i]
+        if not np.isfinite(p):
+            index[i] = 0
+            for s in range(2):
+                k = 2 * i + s
+                row0[k], col0[k], frac_row[k], frac_col[k] = 0, 0, 0.0, 0.0
+                weight[k] = layer_weight[i] if s == 0 else 0.0
+            continue
+        j = np.floor(t / p)
+        index[i] = np.int64(j)
+        u = (t - (j + 1 - fade_fraction) * p) / (fade_fraction * p)
+        w1 = 0.0
+        w0 = 1.0
+        if u >= 0:
+            a = 0.5 * np.pi * min(u, 1.0)
+            w0, w1 = np.cos(a), np.sin(a)
+        for s in range(2):
+            k = 2 * i + s
+            age = t - (j + s - fade_fraction) * p
+            for axis in range(2):
+                offset = -velocity[i, axis] * age
+                start = np.floor(offset)
+                if axis == 0:
+                    row0[k] = np.int64(start) % shapes[k, 0]
+                    frac_row[k] = offset - start
+                else:
+                    col0[k] = np.int64(start) % shapes[k, 1]
+                    frac_col[k] = offset - start
+            weight[k] = layer_weight[i] * (w0 if s == 0 else w1)
 
 
 # -- references -------------------------------------------------------------------------------

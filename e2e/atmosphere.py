@@ -1,15 +1,36 @@
-"""Frozen-flow turbulence: the KAON 303 seven-layer profile or a single layer, von Karman spectrum.
+"""Turbulence that never repeats: frozen flow plus an evolving ("boiling") part, von Karman.
 
-Each layer is a periodic FFT phase screen (von Karman PSD, Eq. ``von_karman_psd``) sampled at the
-pupil pixel pitch and translated past the pupil by its wind. Sub-pixel translations use a
-separable cubic-convolution (Keys / Catmull-Rom) kernel: every pupil pixel shares the same
-fractional offset, so a frame costs eight weighted array slices per layer. The cubic kernel
-keeps the power at the DM's control radius (10 cycles per pupil, 1/8 cycle per pixel at 80 px)
-within 2 % at the worst offset, where bilinear interpolation would lose 15 %.
+The KAON 303 seven-layer profile or a single layer. Each layer's phase power is split:
 
-The screen is long enough for the wind to carry it past the pupil for the whole run (capped at
-``screen_max_pixels``; beyond that the turbulence repeats). Its short side spans at least three
-outer scales so the low orders (tip/tilt) keep their von Karman variance.
+- **Frozen flow** (``frozen_fraction`` f of the power in the controllable band, all of it
+  outside): the layer moves with its wind, unchanged. On Maunakea 20-40 % of the controllable
+  phase power moves as frozen flow (Poyneer, van Dam & Veran 2009, from Keck and Altair
+  telemetry; docs/SOURCES.md); the default f = 0.3 is the middle of that range.
+- **Evolving** (1 - f of the power in the controllable band, the DM's Fourier square
+  ``|f_x|, |f_y| <= 1 / (2 pitch)``): each spatial Fourier mode k of the layer is a first-order
+  autoregressive process in place (Srinath et al. 2015, Opt. Express 23, 33335, without their
+  translation term), ``c_k(t + dt) = a_k c_k(t) + sqrt(1 - a_k^2) n_k``, ``a_k = exp(-dt / tau_k)``.
+  Its decorrelation time follows the spatial frequency: the evolving part decorrelates over the
+  site's coherence time tau0 (0.314 r0 / v_eff) exactly as much as the layer's frozen flow
+  would, ``exp(-tau0 / tau_k) = J0(2 pi |k| v tau0)``, i.e. ``tau_k ~ 4 / (tau0 (2 pi |k| v)^2)``
+  (our choice: the evolving part keeps the measured coherence time of the site, so the
+  integrator's servo-lag error stays that of the winds; what changes is that only the frozen
+  part can be predicted from its past).
+
+**Frozen screens never repeat.** Each layer's frozen part is a chain of independent periodic FFT
+screens (each side at least three outer scales, so tip/tilt keeps its von Karman variance, and
+long enough along the wind that a screen is never seen twice), cross-faded with weights
+cos(pi u / 2), sin(pi u / 2) over the last quarter of each screen's time: two independent screens
+so weighted have exactly the von Karman statistics at every instant, and both move with the
+wind, so the field stays frozen flow on the scale of a crossing (a screen lives for several
+pupil crossings). Screen j of layer l is drawn from its own seed (the atmosphere's seed, l, j),
+so the frozen part is a pure function of time. The evolving part is drawn frame by frame, so
+``opd_m`` must be called at non-decreasing times (as the loop does).
+
+Sub-pixel translations use a separable cubic-convolution (Keys / Catmull-Rom) kernel: every pupil
+pixel shares the same fractional offset, so a frame costs eight weighted array slices per screen;
+at the DM's control radius (1/8 cycle per pixel at 80 px) it keeps the power within 2 %, where
+bilinear interpolation would lose 15 %.
 
 All screens are drawn at r0 = 1 m at 500 nm and scaled by ``r0(t)**(-5/6)`` each frame, so the
 seeing can follow a DIMM-like time series. OPD is achromatic: metres.
@@ -20,10 +41,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft
+import scipy.special
 from numba.typed import List
 
-from ._kernels import add_layers
-from .config.system import AtmosphereConfig
+from ._kernels import add_layers, frozen_geometry
+from .config.system import KAON303_DIRECTIONS_DEG, AtmosphereConfig  # noqa: F401 (the default directions)
 
 R0_WAVELENGTH_M = 500e-9
 
@@ -37,6 +59,9 @@ KAON303 = (
     (12000.0, 0.111, 29.0),
     (14800.0, 0.027, 29.0),
 )
+
+FADE_FRACTION = 0.25
+"""Fraction of each frozen screen's main period over which it cross-fades into the next."""
 
 
 @dataclass(frozen=True)
@@ -57,10 +82,7 @@ class LayerSpec:
 
 def layer_specs(cfg: AtmosphereConfig) -> list[LayerSpec]:
     """The layers of ``cfg``: KAON 303 or one ground layer, speeds scaled by ``wind_speed_scale``."""
-    if cfg.profile == "single":
-        table = ((0.0, 1.0, cfg.wind_speed_mps),)
-    else:
-        table = KAON303
+    table = ((0.0, 1.0, cfg.wind_speed_mps),) if cfg.profile == "single" else KAON303
     dirs = cfg.wind_direction_deg
     if isinstance(dirs, list):
         if len(dirs) == 1:
@@ -97,14 +119,18 @@ def von_karman_structure_function(r_m: np.ndarray, r0_m: float, outer_scale_m: f
 
 
 def make_phase_screen(shape: tuple[int, int], pixel_m: float, r0_m: float, outer_scale_m: float,
-                      rng: np.random.Generator) -> np.ndarray:
+                      rng: np.random.Generator, power_scale=None) -> np.ndarray:
     """Periodic von Karman phase screen (rad at the r0 wavelength), shape (ny, nx), by the FFT
-    method: white complex noise coloured by sqrt(PSD df_x df_y); the mean (f = 0) is removed."""
+    method: white complex noise coloured by sqrt(PSD df_x df_y); the mean (f = 0) is removed.
+    ``power_scale(fy, fx)`` (cycles per m, broadcast) multiplies the PSD (e.g. the frozen share)."""
     ny, nx = shape
-    fy = scipy.fft.fftfreq(ny, pixel_m)
-    fx = scipy.fft.fftfreq(nx, pixel_m)
-    f = np.hypot(fy[:, None], fx[None, :])
-    amplitude = np.sqrt(von_karman_psd(np.where(f > 0, f, 1.0), r0_m, outer_scale_m) / (ny * nx * pixel_m ** 2))
+    fy = scipy.fft.fftfreq(ny, pixel_m)[:, None]
+    fx = scipy.fft.fftfreq(nx, pixel_m)[None, :]
+    f = np.hypot(fy, fx)
+    psd = von_karman_psd(np.where(f > 0, f, 1.0), r0_m, outer_scale_m)
+    if power_scale is not None:
+        psd = psd * power_scale(fy, fx)
+    amplitude = np.sqrt(psd / (ny * nx * pixel_m ** 2))
     amplitude[0, 0] = 0.0
     noise = rng.standard_normal((ny, nx)) + 1j * rng.standard_normal((ny, nx))
     return scipy.fft.fft2(noise * amplitude).real
@@ -117,48 +143,156 @@ def cubic_weights(frac: float) -> np.ndarray:
     return 0.5 * np.array([-f3 + 2 * f2 - frac, 3 * f3 - 5 * f2 + 2, -3 * f3 + 4 * f2 + frac, f3 - f2])
 
 
-def _screen_side(path_m: float, n_pupil: int, pixel_m: float, outer_scale_m: float, max_px: int) -> int:
-    need = int(np.ceil(path_m / pixel_m)) + n_pupil + 8
-    floor = max(2 * n_pupil + 8, int(np.ceil(3 * outer_scale_m / pixel_m)))
-    return int(min(scipy.fft.next_fast_len(max(need, floor), real=False), max_px))
+def coherence_time_s(specs: list[LayerSpec], r0_m: float) -> float:
+    """The site's coherence time tau0 = 0.314 r0 / v_eff (s, at 500 nm), v_eff the Cn2-weighted
+    5/3-moment of the wind speeds (Roddier 1981); infinite without wind."""
+    v = np.array([s.speed_mps for s in specs])
+    w = np.array([s.cn2_fraction for s in specs])
+    v_eff = float(np.sum(w * v ** (5 / 3)) ** (3 / 5))
+    return 0.314 * r0_m / v_eff if v_eff > 0 else np.inf
 
 
-class FrozenFlowLayer:
-    """One frozen-flow layer: a periodic OPD screen (m, at r0 = 1 m) translated by its wind."""
+class ControllableBand:
+    """The spatial frequencies where the phase power is split between frozen flow and evolution:
+    the DM's Fourier square ``|f_x|, |f_y| <= limit`` (cycles per m), sampled on the grid of
+    pitch ``step`` (cycles per m) of the evolving part, without its f = 0 cell."""
 
-    def __init__(self, spec: LayerSpec, n_pupil: int, pixel_m: float, duration_s: float,
-                 outer_scale_m: float, max_px: int, rng: np.random.Generator):
-        self.spec = spec
-        self.n = n_pupil
-        self.pixel_m = pixel_m
+    def __init__(self, limit_per_m: float, step_per_m: float):
+        self.limit, self.step = float(limit_per_m), float(step_per_m)
+        k = int(np.floor(self.limit / self.step))
+        self.frequencies = np.arange(-k, k + 1) * self.step  # along one axis
+
+    def contains(self, fy, fx):
+        """True where the frequency (cycles per m, arrays that broadcast) falls in a cell of the
+        band: the same cells as the evolving part's grid, so the two parts partition the spectrum."""
+        edge = (len(self.frequencies) // 2 + 0.5) * self.step
+        centre = (np.abs(fy) < 0.5 * self.step) & (np.abs(fx) < 0.5 * self.step)
+        return (np.abs(fy) < edge) & (np.abs(fx) < edge) & ~centre
+
+
+class FrozenLayer:
+    """One layer's frozen flow: a chain of independent periodic OPD screens (m, r0 = 1 m), each
+    moved by the wind and cross-faded into the next, so the pupil never sees a screen twice.
+
+    Screen j is the main one during [j P, (j + 1) P) and fades in over the last FADE_FRACTION of
+    the period before it; it is sampled at the offset ``-v (t - b_j)`` (pixels) from its birth
+    ``b_j = (j - FADE_FRACTION) P``. ``P`` makes a screen's travel twice its short side along the
+    faster axis of the wind; its sides hold that travel plus the pupil."""
+
+    def __init__(self, spec: LayerSpec, n_pupil: int, pixel_m: float, outer_scale_m: float,
+                 power_scale, seed: tuple[int, ...]):
+        self.spec, self.n, self.pixel_m = spec, n_pupil, pixel_m
+        self.outer_scale_m, self.power_scale, self.seed = outer_scale_m, power_scale, seed
         vx, vy = spec.velocity_mps
-        shape = (_screen_side(abs(vy) * duration_s, n_pupil, pixel_m, outer_scale_m, max_px),
-                 _screen_side(abs(vx) * duration_s, n_pupil, pixel_m, outer_scale_m, max_px))
-        phase = make_phase_screen(shape, pixel_m, 1.0, outer_scale_m, rng)
-        self.screen = (phase * R0_WAVELENGTH_M / (2 * np.pi)).astype(np.float32)
         self.velocity_px_per_s = np.array([vy, vx]) / pixel_m  # (rows, cols)
-        self.repeats_after_s = min(
-            (s / abs(v) for s, v in zip(shape, self.velocity_px_per_s) if abs(v) > 0), default=np.inf)
+        short = max(2 * n_pupil + 8, int(np.ceil(3 * outer_scale_m / pixel_m)))
+        fastest = float(np.abs(self.velocity_px_per_s).max())
+        self.period_s = 2 * short / ((1 + FADE_FRACTION) * fastest) if fastest > 0 else np.inf
+        travel = np.abs(self.velocity_px_per_s) * (1 + FADE_FRACTION) * (self.period_s if fastest > 0 else 0.0)
+        self.shape = tuple(int(scipy.fft.next_fast_len(max(short, int(np.ceil(t)) + n_pupil + 8), real=False))
+                           for t in travel)
+        self._screens: dict[int, np.ndarray] = {}
 
-    def _offset(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """Integer start (row, col) and fractional part of the screen position at ``t_s``: the
-        screen moves by velocity x t, so the pupil samples it at -velocity x t."""
-        offset = -self.velocity_px_per_s * t_s
-        start = np.floor(offset).astype(int)
-        return start, offset - start
+    def screen(self, j: int) -> np.ndarray:
+        """Screen j (float32 OPD, m at r0 = 1 m), drawn from its own seed."""
+        if j not in self._screens:
+            for old in [i for i in self._screens if i < j - 1]:
+                del self._screens[old]
+            rng = np.random.default_rng(np.random.SeedSequence(self.seed + (j,)))
+            phase = make_phase_screen(self.shape, self.pixel_m, 1.0, self.outer_scale_m, rng, self.power_scale)
+            self._screens[j] = (phase * R0_WAVELENGTH_M / (2 * np.pi)).astype(np.float32)
+        return self._screens[j]
+
+    def active(self, t_s: float) -> list[tuple[int, float, np.ndarray]]:
+        """The screens seen at ``t_s``: (index j, weight, sampling offset (rows, cols) in px)."""
+        if not np.isfinite(self.period_s):
+            return [(0, 1.0, np.zeros(2))]
+        p = self.period_s
+        j = int(np.floor(t_s / p))
+        u = (t_s - (j + 1 - FADE_FRACTION) * p) / (FADE_FRACTION * p)
+        pairs = [(j, 1.0)] if u < 0 else [(j, np.cos(0.5 * np.pi * u)), (j + 1, np.sin(0.5 * np.pi * u))]
+        return [(i, w, -self.velocity_px_per_s * (t_s - (i - FADE_FRACTION) * p)) for i, w in pairs]
 
     def opd_m(self, t_s: float) -> np.ndarray:
-        """OPD (m, r0 = 1 m) seen by the (n, n) pupil pixels at time ``t_s`` (cubic interpolation,
-        plain numpy: the reference of the fused kernel of :meth:`Atmosphere.opd_m`)."""
-        start, frac = self._offset(t_s)
-        ny, nx = self.screen.shape
-        rows = np.arange(start[0] - 1, start[0] + self.n + 2) % ny
-        cols = np.arange(start[1] - 1, start[1] + self.n + 2) % nx
-        block = self.screen[np.ix_(rows, cols)]
-        wx, wy = cubic_weights(frac[1]), cubic_weights(frac[0])
-        n = self.n
-        along_x = wx[0] * block[:, 0:n] + wx[1] * block[:, 1:n + 1] + wx[2] * block[:, 2:n + 2] + wx[3] * block[:, 3:n + 3]
-        return wy[0] * along_x[0:n] + wy[1] * along_x[1:n + 1] + wy[2] * along_x[2:n + 2] + wy[3] * along_x[3:n + 3]
+        """OPD (m, r0 = 1 m) on the (n, n) pupil pixels at ``t_s`` (cubic interpolation, plain
+        numpy: the reference of the fused kernel of :meth:`Atmosphere.opd_m`)."""
+        total = np.zeros((self.n, self.n))
+        for j, weight, offset in self.active(t_s):
+            total += weight * shifted(self.screen(j), offset, self.n)
+        return total
+
+
+def shifted(screen: np.ndarray, offset_px: np.ndarray, n: int) -> np.ndarray:
+    """The (n, n) block of the periodic ``screen`` starting at the sub-pixel ``offset_px`` (rows,
+    cols), cubic convolution."""
+    start = np.floor(offset_px).astype(int)
+    frac = offset_px - start
+    ny, nx = screen.shape
+    block = screen[np.ix_(np.arange(start[0] - 1, start[0] + n + 2) % ny, np.arange(start[1] - 1, start[1] + n + 2) % nx)]
+    wx, wy = cubic_weights(frac[1]), cubic_weights(frac[0])
+    along_x = sum(wx[i] * block[:, i:i + n] for i in range(4))
+    return sum(wy[i] * along_x[i:i + n] for i in range(4))
+
+
+class EvolvingTurbulence:
+    """The evolving share (1 - f) of every layer's power in the controllable band: per layer and
+    Fourier mode k of a grid of period twice the pupil, an AR(1) in place with decorrelation
+    time ``tau_k = -tau0 / ln J0(2 pi |k| v tau0)``; OPD in m at r0 = 1 m (500 nm).
+
+    The field is real, so one mode of each pair (k, -k) is kept (``2 Re sum c_k exp(2 pi i k.x)``);
+    layers of the same wind speed share their decorrelation times, so their AR(1) processes add
+    up to one (the variances add), which saves random draws."""
+
+    def __init__(self, specs: list[LayerSpec], n_pupil: int, pixel_m: float, band: ControllableBand,
+                 frozen_fraction: float, tau0_s: float, outer_scale_m: float, rng: np.random.Generator):
+        self.n, self.rng, self.t_s = n_pupil, rng, None
+        k = band.frequencies
+        ky, kx = np.meshgrid(k, k, indexing="ij")
+        half = (ky > 0) | ((ky == 0) & (kx > 0))  # one of each pair (k, -k), not k = 0
+        self.ky, self.kx = ky[half], kx[half]
+        kr = np.hypot(self.ky, self.kx)
+        variance = (1.0 - frozen_fraction) * von_karman_psd(kr, 1.0, outer_scale_m) * band.step ** 2  # rad^2
+        speeds = sorted({s.speed_mps for s in specs})
+        cn2 = np.array([sum(s.cn2_fraction for s in specs if s.speed_mps == v) for v in speeds])[:, None]
+        # c = sigma (z1 + i z2) / sqrt(2), z standard normal: the pair (k, -k) then has 2 var(k)
+        self.sigma = (np.sqrt(variance * cn2 / 2) * R0_WAVELENGTH_M / (2 * np.pi)).astype(np.float32)
+        speed_tau0 = np.array(speeds)[:, None] * tau0_s if np.isfinite(tau0_s) else np.zeros((len(speeds), 1))
+        x = np.minimum(2 * np.pi * kr[None, :] * speed_tau0, 2.4)  # J0 > 0 up to 2.405
+        with np.errstate(divide="ignore"):
+            self.tau_s = np.where(x > 0, -tau0_s / np.log(scipy.special.j0(x)), np.inf)  # (speeds, modes)
+        self.state = self._normal() * self.sigma  # stationary start
+        y = np.arange(n_pupil) * pixel_m
+        rows, cols = np.unique(self.ky), np.unique(self.kx)
+        self._ey = (2 * np.exp(2j * np.pi * np.outer(y, rows))).astype(np.complex64)
+        self._ex = np.exp(2j * np.pi * np.outer(y, cols)).astype(np.complex64).T.copy()
+        self._row, self._col = np.searchsorted(rows, self.ky), np.searchsorted(cols, self.kx)
+        self._coeffs = np.zeros((rows.size, cols.size), dtype=np.complex64)
+        self._decay_dt, self._decay, self._kick = None, None, None
+
+    def _normal(self) -> np.ndarray:
+        """Complex normal deviates z1 + i z2 (z standard normal, float32), one per state entry."""
+        z = self.rng.standard_normal((2,) + self.sigma.shape, dtype=np.float32)
+        return z[0] + 1j * z[1]
+
+    def advance(self, t_s: float) -> None:
+        """Evolve every mode from the last time to ``t_s`` (exact AR(1) over any step)."""
+        if self.t_s is not None:
+            dt = t_s - self.t_s
+            if dt < 0:
+                raise ValueError("the evolving turbulence only moves forward in time")
+            if dt > 0:
+                if dt != self._decay_dt:
+                    a = np.exp(-dt / self.tau_s)
+                    self._decay_dt = dt
+                    self._decay, self._kick = a.astype(np.float32), (np.sqrt(1 - a * a) * self.sigma).astype(np.float32)
+                self.state = self._decay * self.state + self._kick * self._normal()
+        self.t_s = t_s
+
+    def opd_m(self, t_s: float) -> np.ndarray:
+        """The evolving OPD (m, r0 = 1 m) on the (n, n) pupil pixels at ``t_s``."""
+        self.advance(t_s)
+        self._coeffs[self._row, self._col] = self.state.sum(axis=0)
+        return (self._ey @ self._coeffs @ self._ex).real.astype(np.float64)
 
 
 class SeeingSeries:
@@ -175,10 +309,6 @@ class SeeingSeries:
     def __call__(self, t_s: float) -> float:
         return float(np.interp(t_s, self.times_s, self.values_m))
 
-    @property
-    def reference_m(self) -> float:
-        return float(self.values_m[0])
-
 
 def seeing_arcsec(r0_m: float) -> float:
     """Seeing FWHM at 500 nm (arcsec): 0.98 lambda / r0."""
@@ -186,41 +316,57 @@ def seeing_arcsec(r0_m: float) -> float:
 
 
 class Atmosphere:
-    """The turbulence above the telescope: the sum of the frozen-flow layers, OPD in metres on the
-    (n, n) pupil grid, scaled to r0(t) at each time."""
+    """The turbulence above the telescope: frozen flow plus evolution of every layer, OPD in
+    metres on the (n, n) pupil grid, scaled to r0(t) at each time. ``control_limit_per_m`` is the
+    DM's Nyquist frequency 1 / (2 pitch) (cycles per m), the edge of the controllable band."""
 
-    def __init__(self, cfg: AtmosphereConfig, n_pupil: int, pupil_diameter_m: float, duration_s: float,
-                 rng: np.random.Generator):
+    repeats_after_s = None
+    """The turbulence never repeats (recorded as null in summary.json)."""
+
+    def __init__(self, cfg: AtmosphereConfig, n_pupil: int, pupil_diameter_m: float, rng: np.random.Generator,
+                 control_limit_per_m: float):
         self.cfg = cfg
+        self.n = n_pupil
         self.seeing = SeeingSeries(cfg.r0_m)
         pixel_m = pupil_diameter_m / n_pupil
         self.specs = layer_specs(cfg)
-        self.layers = [FrozenFlowLayer(s, n_pupil, pixel_m, duration_s, cfg.outer_scale_m,
-                                       cfg.screen_max_pixels, rng) for s in self.specs]
+        f = cfg.frozen_fraction
+        band = ControllableBand(control_limit_per_m, 1.0 / (2 * n_pupil * pixel_m))
+        frozen_share = None if f == 1.0 else (lambda fy, fx: np.where(band.contains(fy, fx), f, 1.0))
+        root = tuple(int(x) for x in rng.integers(0, 2 ** 63, size=2))
+        self.layers = [FrozenLayer(s, n_pupil, pixel_m, cfg.outer_scale_m, frozen_share, root + (i,))
+                       for i, s in enumerate(self.specs)]
+        self.tau0_s = coherence_time_s(self.specs, float(self.seeing.values_m[0]))
+        self.evolving = None if f == 1.0 else EvolvingTurbulence(
+            self.specs, n_pupil, pixel_m, band, f, self.tau0_s, cfg.outer_scale_m, np.random.default_rng(root + (99,)))
         self._weights = np.array([np.sqrt(s.cn2_fraction) for s in self.specs])
-        self._screens = List([layer.screen for layer in self.layers])  # for the one-call kernel
-        self._velocities = np.array([layer.velocity_px_per_s for layer in self.layers])  # (layers, 2)
-        self._shapes = np.array([layer.screen.shape for layer in self.layers])
+        self._period = np.array([layer.period_s for layer in self.layers])
+        m = 2 * len(self.layers)
+        self._geometry = (np.zeros(m, np.int64), np.zeros(m, np.int64), np.zeros(m), np.zeros(m), np.zeros(m),
+                          np.zeros(len(self.layers), np.int64))  # row0, col0, frac_row, frac_col, weight, j
+        self._velocity = np.array([layer.velocity_px_per_s for layer in self.layers])  # (layers, 2)
+        self._slot_of = np.zeros(len(self.layers), dtype=np.int64)  # screen index held in each slot 0
+        self._slots = List([layer.screen(j) for layer in self.layers for j in (0, 1)])  # for the kernel
+        self._shapes = np.array([layer.shape for layer in self.layers for _ in (0, 1)])
 
-    @property
-    def repeats_after_s(self) -> float:
-        """Time after which the fastest-repeating layer starts over (s)."""
-        return min(layer.repeats_after_s for layer in self.layers)
-
-    def opd_m(self, t_s: float) -> np.ndarray:
-        """Turbulent OPD (m), shape (n, n), at time ``t_s`` (s)."""
-        scale = self.seeing(t_s) ** (-5.0 / 6.0)
-        total = np.zeros((self.layers[0].n, self.layers[0].n))
-        offset = -self._velocities * t_s  # as FrozenFlowLayer._offset, for all layers at once
-        start = np.floor(offset)
-        frac = offset - start
-        start = start.astype(np.int64) % self._shapes  # periodic screens: start inside them
-        add_layers(self._screens, start[:, 0], start[:, 1], frac[:, 0], frac[:, 1], self._weights * scale, total)
+    def frozen_opd_m(self, t_s: float) -> np.ndarray:
+        """The frozen-flow OPD (m, r0 = 1 m) at ``t_s``, every screen in one kernel call (the
+        weights and offsets of :meth:`FrozenLayer.active`, for all layers at once)."""
+        g = self._geometry
+        frozen_geometry(t_s, self._period, self._velocity, self._weights, self._shapes, FADE_FRACTION, *g)
+        j = g[-1]
+        if not np.array_equal(j, self._slot_of):  # a layer moved on to its next screen
+            for i in np.flatnonzero(j != self._slot_of):
+                layer = self.layers[i]
+                self._slots[2 * i], self._slots[2 * i + 1] = layer.screen(int(j[i])), layer.screen(int(j[i]) + 1)
+                self._slot_of[i] = j[i]
+        total = np.zeros((self.n, self.n))
+        add_layers(self._slots, *g[:-1], total)
         return total
 
-    def coherence_time_s(self, t_s: float = 0.0) -> float:
-        """Greenwood-style coherence time tau0 = 0.314 r0 / v_eff (s), v_eff the 5/3-moment of the winds."""
-        v = np.array([s.speed_mps for s in self.specs])
-        f = np.array([s.cn2_fraction for s in self.specs])
-        v_eff = (np.sum(f * v ** (5 / 3))) ** (3 / 5)
-        return 0.314 * self.seeing(t_s) / v_eff if v_eff > 0 else np.inf
+    def opd_m(self, t_s: float) -> np.ndarray:
+        """Turbulent OPD (m), shape (n, n), at time ``t_s`` (s; non-decreasing from call to call)."""
+        total = self.frozen_opd_m(t_s)
+        if self.evolving is not None:
+            total += self.evolving.opd_m(t_s)
+        return total * self.seeing(t_s) ** (-5.0 / 6.0)

@@ -6,7 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from .config import load_config
+from .config import config_warnings, load_config
 from .errors import UserError
 from .io import atomic_write_json
 
@@ -40,8 +40,33 @@ def prepare_out_dir(out: str | Path) -> Path:
     return out
 
 
-def cmd_validate(args) -> int:
+def warn(configs) -> None:
+    """Print each distinct warning of the configs (allowed settings not fit for science) on stderr."""
+    seen = []
+    for cfg in configs:
+        seen += [w for w in config_warnings(cfg) if w not in seen]
+    for text in seen:
+        print(f"pwfc: warning: {text}", file=sys.stderr)
+
+
+def load_system(args):
+    """The config of ``args.config`` with its overrides, its warnings printed."""
     cfg = load_config(args.config, args.overrides)
+    warn([cfg])
+    return cfg
+
+
+def cmd_validate(args) -> int:
+    from .config.base import read_toml
+    from .config.campaign import load_campaign
+
+    if "dataset" in read_toml(args.config):  # a campaign: every dataset is a whole system
+        campaign = load_campaign(args.config, args.overrides)
+        warn([d.config for d in campaign.datasets])
+        print(f"{args.config}: valid campaign of {len(campaign.datasets)} datasets "
+              f"({', '.join(d.name for d in campaign.datasets)}).")
+        return 0
+    cfg = load_system(args)
     print(f"{args.config}: valid (seed {cfg.seed}, controller {cfg.controller.kind}, "
           f"{cfg.telescope.pupil_pixels}-px pupil, atmosphere {cfg.atmosphere.mode}/{cfg.atmosphere.profile}).")
     return 0
@@ -50,7 +75,7 @@ def cmd_validate(args) -> int:
 def cmd_simulate(args) -> int:
     from .simulate import simulate
 
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_system(args)
     seconds = cfg.loop.seconds if args.seconds is None else args.seconds
     if seconds <= 0:
         raise UserError(f"--seconds {seconds} must be > 0.")
@@ -79,7 +104,7 @@ def cmd_simulate(args) -> int:
 def cmd_observe(args) -> int:
     from .observe import observe, total_ao_frames
 
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_system(args)
     out = prepare_out_dir(args.out)
     with progress_bar(total_ao_frames(cfg), "observe") as bar:
         s = observe(cfg, out, progress=bar.update)
@@ -130,6 +155,7 @@ def cmd_run(args) -> int:
     from .config.campaign import load_campaign
 
     campaign = load_campaign(args.config, args.overrides)
+    warn([d.config for d in campaign.datasets])
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers {args.workers} must be at least 1.")
     out = prepare_out_dir(args.out or Path("runs") / Path(args.config).stem)

@@ -13,16 +13,8 @@ import numpy as np
 import hcipy
 
 from ._kernels import ell_matvec
+from .actuators import controlled_actuators
 from .config.system import DMConfig
-
-
-def controlled_actuators(actuators_across: int) -> np.ndarray:
-    """Grid indices (i, j) of the controlled actuators, shape (m, 2): the points within
-    (actuators_across / 2) pitches of the grid centre (349 of 21 x 21, as at Keck)."""
-    c = (actuators_across - 1) / 2
-    ij = np.indices((actuators_across, actuators_across)).reshape(2, -1).T
-    r = np.hypot(ij[:, 0] - c, ij[:, 1] - c)
-    return ij[r <= actuators_across / 2]
 
 
 class SparseInfluence:

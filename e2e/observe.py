@@ -99,13 +99,11 @@ class Observation:
                                                 self.system.aperture, rng_for(cfg.seed, "science"))
         self.system.calibration.s_ref = self.system.wfs.measure(
             reference_opd(cfg, self.system, self.camera).reshape(self.system.n, self.system.n))
-        frames = self.n_total_frames * self.n_ao + cfg.predictor.training_frames + 1000
         self.settle_frames = settle_frames(cfg)
         self.predictor = make_controller(cfg.predictor, self.system.dm.actuator_ij, cfg.wfs.frame_rate_hz,
                                          skip_frames=self.settle_frames)
         self.predictor_cm = self.system.calibration.command_matrix(cfg.predictor)
-        self.loop: ClosedLoop = make_loop(cfg, frames / cfg.wfs.frame_rate_hz, self.system,
-                                          pol_controller=cfg.predictor)
+        self.loop: ClosedLoop = make_loop(cfg, self.system, pol_controller=cfg.predictor)
         self.loop.listeners.append(self.predictor)
         self.detector_rng = rng_for(cfg.seed, "detector")
         self.sky_time_s = 0.0
@@ -122,6 +120,7 @@ class Observation:
             "BUNIT": "DN", "CONTROLR": controller, "INSTRUME": "NIRC2 (pwfc simulation)",
             "DATE-OBS": cfg.observation.date_obs, "PWFCVER": __version__,
             "CORONAGR": bool(cfg.science.coronagraph),
+            "FROZFRAC": cfg.atmosphere.frozen_fraction, "TURBREP": "never",
         }
 
     def _geometry(self, t_s) -> tuple[float, float, float]:
@@ -270,6 +269,8 @@ class Observation:
             "training_ao_frames_outside_science": self.training_frames_run,
             "predictor_fit_seconds": getattr(self.predictor, "fit_seconds", []),
             "strehl_offaxis_psf": cam.strehl(psf, perfect),
+            "turbulence_repeats_after_s": self.loop.atmosphere.repeats_after_s,
+            "frozen_fraction": self.cfg.atmosphere.frozen_fraction,
             "seed": self.cfg.seed,
             "wall_seconds": time.perf_counter() - self.t_start,
             "pwfc_version": __version__,

@@ -24,17 +24,19 @@ from .vibration import Vibrations
 log = logging.getLogger(__name__)
 
 
-def make_loop(cfg: Config, duration_s: float, system: AOSystem | None = None,
-              controller=None, pol_controller: ControllerConfig | None = None) -> ClosedLoop:
-    """A ready closed loop for ``cfg``: system (built if not given), atmosphere for ``duration_s``,
-    vibrations, noise, and the leaky integrator unless another controller is given. The POL is
+def make_loop(cfg: Config, system: AOSystem | None = None, controller=None,
+              pol_controller: ControllerConfig | None = None) -> ClosedLoop:
+    """A ready closed loop for ``cfg``: system (built if not given), atmosphere (it never repeats,
+    so a loop runs as long as wanted), vibrations, noise, and the leaky integrator unless another
+    controller is given. The POL is
     reconstructed for ``pol_controller`` (default ``[controller]``): its lag, its number of modes
     and, if its ``pol_modal_gains``, its modal gains. CL_ref, the residual through one CM for
     the whole run, uses ``[controller]``'s modes at unit modal gains."""
     system = system or build_system(cfg)
     pol_controller = pol_controller or cfg.controller
     pol_cm = system.calibration.command_matrix(pol_controller, modal_gains=pol_controller.pol_modal_gains)
-    atmosphere = Atmosphere(cfg.atmosphere, system.n, KECK_DIAMETER_M, duration_s, rng_for(cfg.seed, "atmosphere"))
+    atmosphere = Atmosphere(cfg.atmosphere, system.n, KECK_DIAMETER_M, rng_for(cfg.seed, "atmosphere"),
+                            control_limit_per_m=0.5 / cfg.dm.pitch_m)
     vibrations = Vibrations(cfg.vibration, np.asarray(system.grid.x), np.asarray(system.grid.y),
                             rng_for(cfg.seed, "vibration"))
     controller = controller or LeakyIntegrator(cfg.controller.gain, cfg.controller.leak)
@@ -57,6 +59,8 @@ def telemetry_header(cfg: Config, system: AOSystem, controller_name: str) -> dic
         "NACT": (system.dm.num_actuators, "controlled actuators"),
         "NMODES": (cfg.controller.num_modes, "controlled Zernike modes"),
         "DELAY": (cfg.loop.delay_frames, "true loop delay (frames)"),
+        "FROZFRAC": (cfg.atmosphere.frozen_fraction, "share of controllable power in frozen flow"),
+        "TURBREP": ("never", "turbulence_repeats_after_s: it never repeats"),
         "CTRLNAME": (controller_name, "controller of the run"),
         "SEED": (cfg.seed, "random seed"),
         "PWFCVER": (__version__, "pwfc version"),
@@ -120,7 +124,7 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
     controller = make_controller(cfg.controller, ij, rate, n_frames, skip_frames=settle)
     predicting = cfg.predictor if with_predictor else (cfg.controller if cfg.controller.kind != "integrator" else None)
     controller_name = predicting.kind if predicting else "integrator"
-    loop = make_loop(cfg, seconds, system, controller, pol_controller=predicting)
+    loop = make_loop(cfg, system, controller, pol_controller=predicting)
     swap = None
     if with_predictor:
         trainee = make_controller(cfg.predictor, ij, rate, n_frames, skip_frames=settle)
@@ -149,7 +153,8 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
         "settle_frames": settle,
         "seed": cfg.seed,
         "guide_star_mag_h": cfg.wfs.guide_star_mag_h,
-        "turbulence_repeats_after_s": loop.atmosphere.repeats_after_s,
+        "turbulence_repeats_after_s": loop.atmosphere.repeats_after_s,  # null: never
+        "frozen_fraction": cfg.atmosphere.frozen_fraction,
         "pwfc_version": __version__,
     }
     if predicting is not None:

@@ -12,9 +12,9 @@ TINY = {
     "seed": 3,
     "telescope": {"pupil_pixels": 32},
     "atmosphere": {"r0_m": 0.2},
-    "wfs": {"pixels_across_pupil": 16, "guide_star_mag_h": 5.0},
+    "wfs": {"pixels_across_pupil": 16, "guide_star_mag_h": 5.0, "modulation_steps": 12},  # 12: fast (warns)
     "dm": {"actuators_across": 9, "pitch_m": 0.56 * 21 / 9},
-    "calibration": {"calibrated_modes": 40},
+    "calibration": {"calibrated_modes": 40, "rcond": 0.1},  # 0.1: the optimum at 12 modulation points
     "controller": {"num_modes": 30, "gain": 0.4, "leak": 0.99},
     "loop": {"seconds": 0.2, "settle_s": 0.02},
 }

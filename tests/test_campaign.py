@@ -116,7 +116,8 @@ def test_outputs_of_a_campaign(two_runs):
     assert set(manifest["datasets"]["a"]["timings"]) == {"observe_s", "pipelines_s"}
     header = (out / "summary.csv").read_text().splitlines()[0].split(",")
     assert header == ["dataset", "filt_median_ratio", "filt_std_ratio", "full_median_ratio", "full_std_ratio",
-                      "contrast_gain_3lod", "gain", "mixing", "ho_gain", "cutoff_lod", "order"]
+                      "ref_median_ratio", "ref_std_ratio", "contrast_gain_3lod", "gain", "mixing", "ho_gain",
+                      "cutoff_lod", "order", "integrator_ho_gain", "integrator_cutoff_lod"]
     for stem in ("contrast_curves", "contrast_gains", "rms_histograms", "rms_timeseries", "psd"):
         assert (out / f"{stem}.png").stat().st_size > 0 and (out / f"{stem}.pdf").stat().st_size > 0
     for name in ("a", "b"):

@@ -120,7 +120,8 @@ def test_unstable_gain_exits_2_and_writes_nothing(tmp_path):
     out = tmp_path / "run"
     proc = run_pwfc("simulate", str(cfg), "--out", str(out))
     assert proc.returncode == 2
-    assert "diverged" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    errors = [line for line in proc.stderr.splitlines() if not line.startswith("pwfc: warning:")]
+    assert len(errors) == 1 and "diverged" in errors[0]
     assert not out.exists()
 
 

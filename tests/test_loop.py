@@ -47,7 +47,7 @@ def measured_rejection(cfg, n_frames, modes=(0, 20), white=True):
     """PSD of the true closed-loop residual over the PSD of the open-loop disturbance, summed over
     Zernike modes ``modes[0]:modes[1]`` of the DM (both known exactly in a simulation)."""
     system = build_system(cfg)
-    loop = make_loop(cfg, n_frames / cfg.wfs.frame_rate_hz + 0.1, system)
+    loop = make_loop(cfg, system)
     basis = system.calibration.m2c[:, modes[0]:modes[1]]
     shapes = system.dm.opd_m(basis).astype(float)
     loop.atmosphere = InControlledModes(shapes, system.n, None if white else loop.atmosphere)
@@ -98,7 +98,7 @@ def test_vibration_line_appears_at_its_frequency_with_the_rejected_amplitude():
                                                           "axis_deg": 0.0},
                            atmosphere={"mode": "sky", "profile": "single", "r0_m": 5.0, "wind_speed_mps": 5.0})
     system = build_system(cfg)
-    loop = make_loop(cfg, 2.3, system)
+    loop = make_loop(cfg, system)
     x = np.asarray(system.grid.x)[system.support]
     w = system.weights
     tilts = []
@@ -121,16 +121,16 @@ def _run(overrides, seconds=0.25):
     return simulate(cfg).summary
 
 
-@pytest.mark.parametrize("mode, factor", [("sky", 1.03), ("dm", 1.15)])
-def test_residual_grows_with_wind_speed(mode, factor):
-    """Servo-lag: a 6x faster wind triples the residual of the controlled modes (CL_filt), and the
-    true residual grows though the tiny DM's fitting error dominates it."""
+@pytest.mark.parametrize("mode", ["sky", "dm"])
+@pytest.mark.parametrize("frozen_fraction", [1.0, 0.3])
+def test_residual_grows_with_wind_speed(mode, frozen_fraction):
+    """Servo-lag: a 6x faster wind gives the controlled modes (CL_filt) about 3x the residual
+    (measured 3.1-3.5x; the open loop would not change). The tiny DM's fitting error dominates
+    the true residual, which is therefore not a servo-lag measure here."""
     common = {"calibration": {"calibrated_modes": 60}, "controller": {"num_modes": 55}}
-    slow = _run({"atmosphere": {"mode": mode, "wind_speed_scale": 0.5}, **common})
-    fast = _run({"atmosphere": {"mode": mode, "wind_speed_scale": 3.0}, **common})
-    assert fast["residual_nm_median"] > factor * slow["residual_nm_median"]
-    assert fast["cl_filt_nm_median"] > 2.0 * slow["cl_filt_nm_median"]
-    assert fast["strehl_h_median"] < slow["strehl_h_median"]
+    slow = _run({"atmosphere": {"mode": mode, "wind_speed_scale": 0.5, "frozen_fraction": frozen_fraction}, **common})
+    fast = _run({"atmosphere": {"mode": mode, "wind_speed_scale": 3.0, "frozen_fraction": frozen_fraction}, **common})
+    assert fast["cl_filt_nm_median"] > 2.7 * slow["cl_filt_nm_median"]
 
 
 def test_full_residual_is_at_least_the_filtered_one():
@@ -168,7 +168,7 @@ def test_telemetry_records_every_frame(tmp_path):
 def test_remove_ptt_takes_piston_tip_and_tilt_out_of_the_turbulence():
     cfg = config_from_dict(tiny_dict(atmosphere={"remove_ptt": True, "mode": "dm"}))
     system = build_system(cfg)
-    loop = make_loop(cfg, 0.2, system)
+    loop = make_loop(cfg, system)
     x = np.asarray(system.grid.x)[system.support]
     y = np.asarray(system.grid.y)[system.support]
     w = system.weights
@@ -177,6 +177,6 @@ def test_remove_ptt_takes_piston_tip_and_tilt_out_of_the_turbulence():
         for shape in (np.ones_like(x), x, y):
             assert abs(w @ (opd * shape)) < 1e-9 * np.sqrt(w @ opd ** 2) * np.sqrt(w @ shape ** 2) * 1e3
     raw_cfg = config_from_dict(tiny_dict(atmosphere={"mode": "dm"}))
-    raw = make_loop(raw_cfg, 0.2, build_system(raw_cfg))
+    raw = make_loop(raw_cfg, build_system(raw_cfg))
     opd = raw.turbulence_opd(0.0)
     assert abs(w @ (opd * x)) > 1e-3 * np.sqrt(w @ opd ** 2) * np.sqrt(w @ x ** 2)

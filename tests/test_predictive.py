@@ -13,7 +13,8 @@ from e2e.system import build_system
 
 
 def pol_config(delay, **extra):
-    sections = dict(atmosphere={"mode": "dm", "profile": "single", "r0_m": 2.0, "wind_speed_mps": 20.0},
+    sections = dict(atmosphere={"mode": "dm", "profile": "single", "r0_m": 2.0, "wind_speed_mps": 20.0,
+                                "frozen_fraction": 1.0},
                     wfs={"photon_noise": False, "read_noise_e": 0.0},
                     controller={"lo_gain": 1.0, "ho_gain": 1.0, "num_modes": 30, "lag": delay},
                     loop={"delay_frames": delay})
@@ -28,7 +29,7 @@ def run_pol(cfg, n_frames, lag, in_controlled_modes=False):
     from test_loop import InControlledModes
 
     system = build_system(cfg)
-    loop = make_loop(cfg, n_frames / 1000 + 0.1, system,
+    loop = make_loop(cfg, system,
                      pol_controller=cfg.controller.model_copy(update={"lag": lag}))
     m2c = system.calibration.m2c
     n = cfg.controller.num_modes
@@ -131,7 +132,7 @@ def test_simulate_trains_then_switches_and_reports_both_parts(kind):
 def test_swap_in_the_middle_of_a_run_changes_the_command_matrix():
     cfg = config_from_dict(tiny_dict(loop={"seconds": 0.2}))
     system = build_system(cfg)
-    loop = make_loop(cfg, 0.3, system)
+    loop = make_loop(cfg, system)
     for _ in range(50):
         loop.step()
     before = loop.reconstruction.effective_matrix

@@ -37,7 +37,7 @@ def test_linear_model_predicts_the_loop_as_it_runs(delay):
                                      loop={"delay_frames": delay}))
     system = build_system(cfg)
     d = zonal_interaction_matrix(system.wfs, system.dm)
-    loop = make_loop(cfg, 1.0, system)
+    loop = make_loop(cfg, system)
     loop.atmosphere = NoTurbulence(system.n)
     kick = system.calibration.m2c[:, :30] @ np.random.default_rng(1).standard_normal(30) * 1.0
     loop.history.append(kick.astype(np.float32))

@@ -5,9 +5,12 @@ and validates everything at once; every problem becomes a one-sentence :class:`C
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from pydantic import Field, model_validator
+
+from ..actuators import controlled_actuators
 
 from .base import ConfigError, Section, apply_overrides, read_toml, validate_model
 from .science import CompanionConfig, ObservationConfig, ScienceConfig, TargetConfig
@@ -15,7 +18,7 @@ from .system import (POL_BUFFER_FRAMES, AtmosphereConfig, CalibrationConfig, Con
                      LoopConfig, TelescopeConfig, VibrationConfig, WFSConfig)
 
 __all__ = [
-    "Config", "ConfigError", "load_config", "config_from_dict", "AtmosphereConfig", "CalibrationConfig",
+    "Config", "ConfigError", "load_config", "config_from_dict", "config_warnings", "eof_regressors", "AtmosphereConfig", "CalibrationConfig",
     "ControllerConfig", "DMConfig", "LoopConfig", "TelescopeConfig", "VibrationConfig", "WFSConfig",
     "POL_BUFFER_FRAMES", "ObservationConfig", "ScienceConfig", "TargetConfig", "CompanionConfig",
 ]
@@ -74,7 +77,43 @@ class Config(Section):
                 raise ValueError(
                     f"{name}.num_modes ({ctrl.num_modes}) cannot exceed "
                     f"calibration.calibrated_modes ({self.calibration.calibrated_modes})")
+            regressors = eof_regressors(ctrl, self.dm.actuators_across) if ctrl is not None else 0
+            if regressors and ctrl.training_frames <= regressors:
+                raise ValueError(
+                    f"{name}.training_frames ({ctrl.training_frames}) must exceed the EOF's {regressors} regressors "
+                    f"(order {ctrl.order} x {regressors // ctrl.order}): with fewer the fit of Eq. 4 is "
+                    f"underdetermined and the predictor makes the loop worse than the integrator; train longer "
+                    f"or lower {name}.order")
         return self
+
+
+def eof_regressors(ctrl: ControllerConfig, actuators_across: int) -> int:
+    """Regressors of one EOF filter (0 if ``ctrl`` is not EOF): ``order`` x the actuators (all of
+    them, or the ``spatial_order`` x ``spatial_order`` neighbourhood)."""
+    if ctrl.kind != "eof":
+        return 0
+    per_frame = len(controlled_actuators(actuators_across)) if ctrl.spatial_order == 0 else ctrl.spatial_order ** 2
+    return ctrl.order * per_frame
+
+
+def config_warnings(cfg: Config) -> list[str]:
+    """Settings that are allowed but not fit for science, one sentence each (the command line
+    prints them)."""
+    out = []
+    need = math.ceil(2 * math.pi * cfg.wfs.modulation_lod)
+    if cfg.wfs.modulation_steps < need:
+        out.append(f"wfs.modulation_steps = {cfg.wfs.modulation_steps} undersamples the "
+                   f"{cfg.wfs.modulation_lod:g} lambda/D modulation circle (fewer than 2 pi r = {need} points, "
+                   "the minimum of SPECULA and OOPAO): the PyWFS then senses the low orders too strongly "
+                   "(tip/tilt 2.3x at 12 points); fine for tests and benchmarks, not for science.")
+    for name in ("controller", "predictor"):
+        ctrl = getattr(cfg, name)
+        p = eof_regressors(ctrl, cfg.dm.actuators_across) if ctrl is not None else 0
+        if p and ctrl.training_frames < 10 * p:
+            out.append(f"{name}.training_frames ({ctrl.training_frames}) gives fewer than 10 frames per EOF "
+                       f"regressor ({p}): expect the prediction error to exceed its optimum by about "
+                       f"p / (l - p) = {p / (ctrl.training_frames - p):.0%} (overfitting).")
+    return out
 
 
 def config_from_dict(data: dict, source: str = "", overrides: list[str] | tuple[str, ...] = ()) -> Config:

@@ -6,11 +6,17 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
+
 from pydantic import Field, field_validator, model_validator
 
 from .base import Section
 
 POL_BUFFER_FRAMES = 120_000  # Keck RTC: up to 120 000 frames (2 min at 1 kHz) of POL commands (paper)
+KAON303_DIRECTIONS_DEG = [0.0, 137.5, 275.0, 52.5, 190.0, 327.5, 105.0]
+"""Default wind directions of the seven KAON 303 layers (deg): our choice, as KAON 303 tabulates
+none. The golden-angle sequence (137.5 deg apart) spreads them evenly, so that no direction is
+preferred (Poyneer et al. 2009 find 1-3 frozen layers, in different directions)."""
 
 
 class TelescopeConfig(Section):
@@ -44,7 +50,8 @@ def _check_series(value, name: str, low: float):
 
 
 class AtmosphereConfig(Section):
-    """Turbulence: KAON 303 seven-layer frozen flow on sky, or played on the DM (daytime tests)."""
+    """Turbulence: KAON 303 seven layers (or one), frozen flow plus evolution, on sky or played on
+    the DM (daytime tests); it never repeats."""
 
     mode: Literal["sky", "dm"] = Field("sky", description=(
         "'sky': full turbulence (all spatial frequencies, aliasing on the PyWFS); 'dm': turbulence "
@@ -59,14 +66,24 @@ class AtmosphereConfig(Section):
     wind_speed_scale: float = Field(1.0, gt=0, le=10, description="multiplies every layer's wind speed")
     wind_speed_mps: float = Field(15.0, ge=0, le=100, description=(
         "wind speed of the 'single' profile (m/s); 15 m/s: the paper's May 24 daytime test"))
-    wind_direction_deg: float | list[float] = Field(0.0, description=(
+    wind_direction_deg: float | list[float] = Field(default_factory=lambda: list(KAON303_DIRECTIONS_DEG), description=(
         "direction the layers move to (deg, counter-clockwise from +x); one value for all layers or "
-        "one per layer. KAON 303 tabulates none; hcipy moves every layer along +x (0 deg)"))
+        "one per layer. Default: KAON 303 tabulates none, so its layers take the golden-angle sequence "
+        "0, 137.5, 275, 52.5, 190, 327.5, 105 (our choice: no preferred direction); the single layer 0"))
+    frozen_fraction: float = Field(0.3, ge=0, le=1, description=(
+        "share of the controllable phase power (the DM's Fourier square) that moves as frozen flow; the "
+        "rest evolves in place, each Fourier mode an AR(1) that decorrelates over the site's coherence "
+        "time as much as the frozen flow would (README). 0.3: Poyneer, van Dam & Veran 2009 measured "
+        "20-40 % on Keck and Altair telemetry. 1 = pure frozen flow (turbulence played on a DM)"))
     remove_ptt: bool = Field(False, description=(
         "remove piston, tip and tilt from the turbulence (the paper's July 27 daytime test)"))
-    screen_max_pixels: int = Field(8192, ge=128, le=65536, description=(
-        "longest side of a layer's periodic phase screen (px); a run longer than the screen repeats "
-        "the turbulence after screen_length / wind_speed"))
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_directions(cls, data):
+        if isinstance(data, dict) and "wind_direction_deg" not in data and data.get("profile") == "single":
+            data = {**data, "wind_direction_deg": 0.0}
+        return data
 
     @field_validator("r0_m")
     @classmethod
@@ -78,6 +95,9 @@ class AtmosphereConfig(Section):
     def _dirs(cls, v):
         if isinstance(v, list) and not v:
             raise ValueError("give one direction, or one per layer")
+        values = v if isinstance(v, list) else [] if v is None else [v]
+        if not all(np.isfinite(values)):
+            raise ValueError("every direction must be a finite number")
         return v
 
 
@@ -121,11 +141,11 @@ class WFSConfig(Section):
         "sensing wavelength (m), monochromatic; 1.63 um = centre of the MKO H band"))
     pixels_across_pupil: int = Field(40, ge=4, le=256, description="PyWFS pixels across each pupil image (paper: 40)")
     modulation_lod: float = Field(5.0, ge=0, le=50, description="modulation radius (lambda/D at wavelength_m; paper: 5)")
-    modulation_steps: int = Field(12, ge=1, le=256, description=(
-        "points on the modulation circle, the first at 0 deg (hcipy's default: 12). 12 points, 2.6 "
-        "lambda/D apart, undersample the circle for the low orders (tip/tilt sensed 2.3x too strongly); "
-        "32 (1 lambda/D apart) converge to the continuous modulation (tests/test_pywfs.py) at 1.9x the "
-        "cost; with 32 set calibration.rcond = 0.03 (README)"))
+    modulation_steps: int = Field(32, ge=1, le=256, description=(
+        "points on the modulation circle, the first at 0 deg. 32 = ceil(2 pi x 5), 1 lambda/D apart, "
+        "converge to the continuous modulation (tests/test_pywfs.py); SPECULA refuses fewer than 2 pi r, "
+        "OOPAO uses 4 ceil(2 pi r / 4) = 32. hcipy's default 12 (2.6 lambda/D apart) senses tip/tilt "
+        "2.3x too strongly and is 1.9x faster: allowed for tests and benchmarks, pwfc validate warns"))
     frame_rate_hz: float = Field(1000.0, gt=0, le=20000, description="loop frame rate (Hz; paper: 1 kHz)")
     guide_star_mag_h: float = Field(5.0, ge=-2, le=20, description=(
         "guide star H magnitude (paper: Strehl > 65 % at H = 5; on sky H = 4.24, 6.1, 6.77)"))
@@ -165,13 +185,14 @@ class CalibrationConfig(Section):
     calibrated_modes: int = Field(350, ge=3, le=2000, description=(
         "Zernike modes calibrated, tip first (paper: up to 350), defined on the circular 10.95 m aperture"))
     poke_nm: float = Field(10.0, gt=0, le=1000, description="RMS OPD of each push and pull (nm)")
-    rcond: float = Field(0.1, gt=0, lt=1, description=(
+    rcond: float = Field(0.05, gt=0, lt=1, description=(
         "singular values below rcond x the largest are dropped when inverting the interaction matrix. "
         "Zernikes defined on the circle but sensed on the hexagonal, obscured Keck pupil make the "
-        "350-mode matrix ill-conditioned (condition number ~1e4). On the reference system (12 "
-        "modulation points, H = 5, 0.5 s) 1e-3 and 1e-2 do not close the loop, and 0.03, 0.1, 0.2 "
-        "give H Strehl 0.76, 0.82, 0.34 (258 of 350 singular modes kept at 0.1); with 32 modulation "
-        "points use 0.03 (0.76; 0.1 gives 0.33). Our choice, not Keck's"))
+        "350-mode matrix ill-conditioned (condition number ~1e4). On the reference system (32 "
+        "modulation points, 1 s, the default turbulence) 0.01 does not close the loop and 0.02, 0.03, "
+        "0.05, 0.07, 0.1 give H Strehl 0.76, 0.77, 0.80, 0.79, 0.001 at H = 5 (0.74, 0.76, 0.79, 0.78 at "
+        "H = 8): 0.05, the optimum, away from the cliff near 0.1. With 12 points, 0.1 was the optimum "
+        "(README). Our choice, not Keck's"))
     cache: bool = Field(True, description="cache the calibration on disk, keyed by the config that made it")
 
 
@@ -197,7 +218,12 @@ class ControllerConfig(Section):
     lag: float = Field(2.0, ge=1.0, le=20, description=(
         "prediction horizon and POL lag (frames, may be fractional, >= 1 since the POL needs a past "
         "command; paper: 2 beats 1 when the true delay is 1.7)"))
-    alpha: float = Field(1.0, ge=0, description="EOF regulariser alpha of Eq. 4 (paper: 1)")
+    alpha: float = Field(1.0, ge=0, le=1e6, description=(
+        "EOF regulariser alpha of Eq. 4, relative to the data: alpha x the mean square of the training "
+        "POL (one frame's mean regressor power, V^2) is added to the diagonal of D D^T, so alpha = 1 "
+        "weighs like one frame against the training_frames frames whatever the seeing (paper: alpha = 1 "
+        "on Keck's POL in volts, of the order of 1 V RMS, about the same). RLMMSE: its initial ridge delta, "
+        "absolute"))
     training_frames: int = Field(60_000, ge=10, le=POL_BUFFER_FRAMES, description=(
         "POL frames used to train the predictor (paper: 60 000 = 1 min for EOF, a few 1000 for RLMMSE)"))
     retrain_every_s: float = Field(0.0, ge=0, description="retrain EOF on the latest frames every so many s; 0 = never")

@@ -293,8 +293,11 @@ class EOFPredictor:
     order : int
         Temporal order ``n`` (frames in ``h(t)``, Eq. 3), ``>= 1``.
     alpha : float
-        Regulariser of Eq. 4 (V^2), ``>= 0``, added to the diagonal of ``D D^T``. ``D D^T`` is a sum
-        over the ``l`` training frames, so the ridge weighs like ``alpha / (l var(w))``.
+        Regulariser of Eq. 4, ``>= 0``, added to the diagonal of ``D D^T``: in V^2, or, with
+        ``relative_alpha``, in units of the training series' mean square (one frame's mean
+        regressor power), so ``alpha = 1`` weighs like one frame against the ``l`` frames of data
+        whatever the turbulence strength. ``D D^T`` is a sum over the ``l`` training frames, so the
+        ridge weighs like ``alpha / (l var(w))`` (absolute) or ``alpha / l`` (relative).
     lag : float
         Prediction horizon (frames), ``>= 0``; fractional lags interpolate the target.
     spatial_order : int
@@ -314,9 +317,11 @@ class EOFPredictor:
         ``l`` of the last fit.
     """
 
-    def __init__(self, order: int, alpha: float, lag: float, spatial_order: int = 0, actuator_ij=None):
+    def __init__(self, order: int, alpha: float, lag: float, spatial_order: int = 0, actuator_ij=None,
+                 relative_alpha: bool = False):
         self.order = reg.check_order(order)
         self.alpha = reg.check_alpha(alpha)
+        self.relative_alpha = bool(relative_alpha)
         self.lag = reg.check_lag(lag)
         self.spatial_order = reg.check_spatial_order(spatial_order, allow_all=True)
         self.neighbours = None
@@ -327,10 +332,6 @@ class EOFPredictor:
         self.filters = None
         self.n_training_pairs = 0
 
-    @property
-    def is_fitted(self) -> bool:
-        return self.filters is not None
-
     def fit(self, w, fft_length: int | None = None) -> "EOFPredictor":
         """Train on a POL series ``w`` of shape ``(n_frames, m)`` (V, time on axis 0), Eq. 4.
 
@@ -340,10 +341,11 @@ class EOFPredictor:
         if self.neighbours is not None and len(self.neighbours) != w.shape[1]:
             raise ValueError(f"actuator_ij lists {len(self.neighbours)} actuators but the data have {w.shape[1]}.")
         auto, cross = normal_equations(w, self.order, self.lag, fft_length)
+        ridge = self.alpha * float(np.mean(w * w)) if self.relative_alpha else self.alpha
         if self.neighbours is None:
-            self.filters = _global_filter(auto, cross, self.order, self.alpha)
+            self.filters = _global_filter(auto, cross, self.order, ridge)
         else:
-            self.filters = _local_filters(auto, cross, self.order, self.alpha, self.neighbours)
+            self.filters = _local_filters(auto, cross, self.order, ridge, self.neighbours)
         self.n_training_pairs = reg.n_training_pairs(len(w), self.order, self.lag)
         return self
 

@@ -58,7 +58,8 @@ class PredictiveController:
         self._since_fit = 0
         self.fit_seconds: list[float] = []
         if cfg.kind == "eof":
-            self.predictor = EOFPredictor(cfg.order, cfg.alpha, cfg.lag, cfg.spatial_order, actuator_ij)
+            self.predictor = EOFPredictor(cfg.order, cfg.alpha, cfg.lag, cfg.spatial_order, actuator_ij,
+                                          relative_alpha=True)
             capacity = training_capacity(cfg) if max_frames is None else min(training_capacity(cfg), max_frames)
             self.buffer = RingBuffer(max(capacity, 1), m)
         else:
