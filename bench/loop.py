@@ -1,19 +1,23 @@
 """Closed-loop rate: our loop against the same loop built from HCIPy's own parts, in one run.
 
 Both loops run the reference configuration (configs/keck_pywfs.toml: 80-px Keck pupil, KAON 303
-seven layers, 349-actuator Xinetics DM, modulated PyWFS with 12 steps at 5 lambda/D, 40 px,
-1 kHz, leaky integrator on the same command matrix, photon and read noise):
+seven layers, 349-actuator Xinetics DM, modulated PyWFS at 5 lambda/D, 40 px, 1 kHz, leaky
+integrator on the same command matrix, photon and read noise), at each of ``--steps``
+modulation points (default 32, the reference, then 12, HCIPy's default), in the same run:
 
-- ours: `e2e.loop.ClosedLoop` (fast PyWFS, FFT frozen-flow screens);
-- hcipy: `hcipy.make_keck_atmospheric_layers` (InfiniteAtmosphericLayer, t += 1 ms),
-  `hcipy.DeformableMirror` with the same influence functions, and
-  `hcipy.ModulatedPyramidWavefrontSensorOptics(fast_modulation_method=True)` (its default q = 3),
-  with the same detector binning, noise, slopes, reconstruction and integrator.
+- ours: `e2e.loop.ClosedLoop` (fast PyWFS, chained frozen-flow screens plus the evolving part);
+- hcipy: `hcipy.make_keck_atmospheric_layers` (InfiniteAtmosphericLayer, t += 1 ms; frozen flow
+  only, so it does less than ours), `hcipy.DeformableMirror` on the same influence functions as
+  a sparse matrix (its own efficient path), and
+  `hcipy.ModulatedPyramidWavefrontSensorOptics(fast_modulation_method=True)` (its default q = 3)
+  with the same number of steps, with the same detector binning, noise, slopes, reconstruction
+  and integrator.
 
 Frames are timed one by one (time.perf_counter); medians are reported, since the machine is
-shared. Prints one JSON object: ours_fps, hcipy_fps, ratio (and the per-stage times).
+shared. Prints one JSON object with, per number of steps: ours_fps, hcipy_fps, ratio (the whole
+loop), pywfs_ratio (the PyWFS stage alone) and the per-stage times.
 
-    python bench/loop.py [--frames 600] [--hcipy-frames 120]
+    python bench/loop.py [--frames 600] [--hcipy-frames 120] [--steps 32,12]
 """
 from __future__ import annotations
 
@@ -72,8 +76,12 @@ class HcipyLoop:
         self.pwfs = hcipy.ModulatedPyramidWavefrontSensorOptics(
             pyramid, cfg.wfs.modulation_lod * wl / KECK_DIAMETER_M, cfg.wfs.modulation_steps,
             fast_modulation_method=True)
-        # the same influence functions, as an hcipy DeformableMirror (surface = OPD / 2)
-        self.dm = hcipy.DeformableMirror(hcipy.ModeBasis(system.dm.influence.astype(float), grid))
+        # the same influence functions, as an hcipy DeformableMirror (surface = OPD / 2), sparse
+        # (HCIPy's own Xinetics functions are sparse; a dense basis would flatter us)
+        import scipy.sparse
+
+        self.dm = hcipy.DeformableMirror(hcipy.ModeBasis(scipy.sparse.csr_matrix(system.dm.influence.astype(float)),
+                                                         grid))
         self.aperture = hcipy.Field(system.aperture, grid)
         self.wavelength = wl
         self.rng = rng_for(cfg.seed, "wfs_noise")
@@ -136,7 +144,8 @@ def time_our_stages(cfg, system, n: int) -> dict:
     out = {}
     slopes = np.zeros(wfs.num_slopes, dtype=np.float32)
     volts = np.ones(system.dm.num_actuators, dtype=np.float32)
-    for name, fn in (("atmosphere", lambda: loop.atmosphere.opd_m(0.51)),
+    clock = iter(0.5 + 1e-3 * np.arange(10 * n + 1))  # the turbulence evolves frame by frame
+    for name, fn in (("atmosphere", lambda: loop.atmosphere.opd_m(next(clock))),
                      ("pywfs", lambda: wfs.measure(opd, loop.noise_rng)),
                      ("pywfs_noise_free", lambda: wfs.measure(opd)),
                      ("reconstruction", lambda: loop.reconstruction(slopes)),
@@ -150,14 +159,8 @@ def time_our_stages(cfg, system, n: int) -> dict:
     return out
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=600)
-    parser.add_argument("--hcipy-frames", type=int, default=120)
-    parser.add_argument("--config", default=str(ROOT / "configs" / "keck_pywfs.toml"))
-    args = parser.parse_args()
-    os.environ.setdefault("PWFC_CACHE", str(ROOT / ".cache"))
-    cfg = load_config(args.config)
+def bench_steps(cfg, args) -> dict:
+    """Ours against HCIPy on ``cfg`` (one number of modulation steps)."""
     system = build_system(cfg)
     with single_threaded_blas():
         ours = time_ours(cfg, system, args.frames)
@@ -165,24 +168,43 @@ def main() -> None:
     hcipy_default_threads = time_hcipy(cfg, system, args.hcipy_frames)
     with single_threaded_blas():
         hcipy_one_thread = time_hcipy(cfg, system, max(args.hcipy_frames // 2, 20))
-    hcipy_best_ms = min(hcipy_default_threads["total_median_ms"], hcipy_one_thread["total_median_ms"])
-    result = {
+    hcipy_best = min((hcipy_default_threads, hcipy_one_thread), key=lambda h: h["total_median_ms"])
+    return {
         "ours_fps": 1e3 / ours["median_ms"],
-        "hcipy_fps": 1e3 / hcipy_best_ms,
-        "ratio": hcipy_best_ms / ours["median_ms"],
+        "hcipy_fps": 1e3 / hcipy_best["total_median_ms"],
+        "ratio": hcipy_best["total_median_ms"] / ours["median_ms"],
+        "pywfs_ratio": hcipy_best["pywfs_median_ms"] / ours_stages["pywfs_median_ms"],
         "ours_frame_ms_median": ours["median_ms"],
         "ours_frame_ms_p90": ours["p90_ms"],
+        "ours_strehl_h_last_frame": ours["strehl_h"],
         "ours_stages_ms": ours_stages,
         "hcipy_frame_ms_median_default_blas_threads": hcipy_default_threads["total_median_ms"],
         "hcipy_frame_ms_median_one_blas_thread": hcipy_one_thread["total_median_ms"],
-        "hcipy_stages_ms": {k: v for k, v in hcipy_default_threads.items() if k != "total_median_ms"},
-        "frames_timed": {"ours": args.frames, "hcipy": args.hcipy_frames},
-        "pupil_pixels": cfg.telescope.pupil_pixels,
-        "modulation_steps": cfg.wfs.modulation_steps,
+        "hcipy_stages_ms": {k: v for k, v in hcipy_best.items() if k != "total_median_ms"},
         "our_fft_size": system.wfs.optics.n_fft,
-        "cpu_count": os.cpu_count(),
-        "load_average_1min": os.getloadavg()[0],
+        "rcond": cfg.calibration.rcond,
     }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=600)
+    parser.add_argument("--hcipy-frames", type=int, default=120)
+    parser.add_argument("--steps", default="32,12", help="modulation steps to compare, comma-separated")
+    parser.add_argument("--config", default=str(ROOT / "configs" / "keck_pywfs.toml"))
+    args = parser.parse_args()
+    os.environ.setdefault("PWFC_CACHE", str(ROOT / ".cache"))
+    base = load_config(args.config)
+    result = {}
+    for steps in (int(s) for s in args.steps.split(",")):
+        # 12 points: the reconstructor truncation that is best for them (calibration.rcond)
+        rcond = base.calibration.rcond if steps >= 32 else 0.1
+        cfg = base.model_copy(update={"wfs": base.wfs.model_copy(update={"modulation_steps": steps}),
+                                      "calibration": base.calibration.model_copy(update={"rcond": rcond})})
+        result[f"steps_{steps}"] = bench_steps(cfg, args)
+    result.update(frames_timed={"ours": args.frames, "hcipy": args.hcipy_frames},
+                  pupil_pixels=base.telescope.pupil_pixels, cpu_count=os.cpu_count(),
+                  load_average_1min=os.getloadavg()[0])
     print(json.dumps(result, indent=2))
 
 

@@ -40,9 +40,23 @@ def multiply_rows(x, factor, out):  # pragma: no cover - numba
 def add_power_runs(y, starts, length, binning, acc):  # pragma: no cover - numba
     """acc[i // b, (k * length + j) // b] += |y[i, starts[k] + j]|^2: one step's intensity on the
     column runs of y, binned b x b (b = 1: not binned); ``length`` is a multiple of b. ``y`` is
-    the complex64 array viewed as float32 pairs (re, im), (rows, 2 n), so the sums vectorise."""
+    the complex64 array viewed as float32 pairs (re, im), (rows, 2 n), so the sums vectorise.
+    With b = 2 the rows are taken in pairs: each output pixel sums its 2 x 2 samples at once."""
     nrows = y.shape[0]
     per_run = length // binning
+    if binning == 2:
+        for i in range(0, nrows - 1, 2):
+            l0, l1 = y[i], y[i + 1]
+            target = acc[i // 2]
+            for k in range(starts.size):
+                s = 2 * starts[k]
+                o = k * per_run
+                for j in range(per_run):
+                    a = s + 4 * j
+                    target[o + j] += (l0[a] * l0[a] + l0[a + 1] * l0[a + 1] + l0[a + 2] * l0[a + 2]
+                                      + l0[a + 3] * l0[a + 3] + l1[a] * l1[a] + l1[a + 1] * l1[a + 1]
+                                      + l1[a + 2] * l1[a + 2] + l1[a + 3] * l1[a + 3])
+        return
     for i in range(nrows):
         line = y[i]
         target = acc[i // binning]
@@ -53,11 +67,6 @@ def add_power_runs(y, starts, length, binning, acc):  # pragma: no cover - numba
                 for j in range(per_run):
                     a = s + 2 * j
                     target[o + j] += line[a] * line[a] + line[a + 1] * line[a + 1]
-            elif binning == 2:
-                for j in range(per_run):
-                    a = s + 4 * j
-                    target[o + j] += (line[a] * line[a] + line[a + 1] * line[a + 1]
-                                      + line[a + 2] * line[a + 2] + line[a + 3] * line[a + 3])
             else:
                 w = 2 * binning
                 for j in range(per_run):

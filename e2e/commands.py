@@ -63,7 +63,8 @@ def cmd_validate(args) -> int:
     if "dataset" in read_toml(args.config):  # a campaign: every dataset is a whole system
         campaign = load_campaign(args.config, args.overrides)
         warn([d.config for d in campaign.datasets])
-        print(f"{args.config}: valid campaign of {len(campaign.datasets)} datasets "
+        n = len(campaign.datasets)
+        print(f"{args.config}: valid campaign of {n} dataset{'s' if n > 1 else ''} "
               f"({', '.join(d.name for d in campaign.datasets)}).")
         return 0
     cfg = load_system(args)

@@ -148,3 +148,30 @@ def test_every_shipped_config_is_valid(path):
         assert campaign.datasets and all(d.config.predictor is not None for d in campaign.datasets)
     else:
         load_config(path)
+
+
+def test_validate_accepts_every_campaign_that_run_accepts():
+    proc = run_pwfc("validate", str(ROOT / "configs" / "quickstart.toml"))
+    assert proc.returncode == 0 and "valid campaign of 1 dataset (servo_lag)" in proc.stdout, proc.stderr
+    proc = run_pwfc("validate", str(ROOT / "configs" / "quickstart.toml"), "--set", "predictor.mixing=2")
+    assert proc.returncode == 2 and "predictor.mixing" in proc.stderr
+
+
+def test_undersampled_modulation_and_short_eof_training_warn(tmp_path):
+    proc = run_pwfc("validate", str(ROOT / "configs" / "keck_pywfs.toml"), "--set", "wfs.modulation_steps=12")
+    assert proc.returncode == 0 and "pwfc: warning: wfs.modulation_steps = 12 undersamples" in proc.stderr
+    proc = run_pwfc("validate", str(ROOT / "configs" / "keck_pywfs.toml"))
+    assert proc.returncode == 0 and "warning" not in proc.stderr  # the reference system is fit for science
+    proc = run_pwfc("validate", str(ROOT / "configs" / "keck_pywfs.toml"), "--set", "predictor.training_frames=20000")
+    assert proc.returncode == 0 and "fewer than 10 frames per EOF regressor (3490)" in proc.stderr
+
+
+def test_an_underdetermined_eof_is_refused_at_load_time():
+    """Order 10 on 349 actuators is 3490 regressors: 2000 training frames cannot fit Eq. 4 (the
+    issue measured the loop going from Strehl 0.78 to 0.29 with it)."""
+    with pytest.raises(ConfigError, match=r"predictor.training_frames \(2000\) must exceed the EOF's 3490 regressors"):
+        config_from_dict({"predictor": {"kind": "eof", "order": 10, "training_frames": 2000}})
+    with pytest.raises(ConfigError, match=r"controller.training_frames \(80\) must exceed the EOF's 90 regressors"):
+        config_from_dict({"controller": {"kind": "eof", "order": 10, "spatial_order": 3, "training_frames": 80}})
+    config_from_dict({"predictor": {"kind": "eof", "order": 10, "training_frames": 3491}})  # determined: allowed
+    config_from_dict({"predictor": {"kind": "rlmmse", "order": 10, "training_frames": 2000}})  # recursive: its own ridge

@@ -237,3 +237,16 @@ def test_bad_data_raise_one_sentence():
         eof.EOFPredictor(2, 0.1, 1).fit(np.random.default_rng(0).standard_normal((50, 4))).predict(np.zeros((3, 4)))
     with pytest.raises(ValueError, match="actuator_ij lists"):
         eof.EOFPredictor(2, 0.1, 1, spatial_order=3, actuator_ij=circle_grid(5, 2.3)).fit(np.ones((50, 4)))
+
+
+def test_relative_alpha_follows_the_data_scale(rng):
+    """``relative_alpha``: the ridge is alpha x mean(w^2), so scaling the POL by 10 (a stronger
+    seeing) leaves the filter unchanged, where an absolute alpha regularises it 100x less; and it
+    equals the absolute ridge alpha x mean(w^2)."""
+    w = random_walk_series(rng, 400, 6)
+    rel = [eof.EOFPredictor(3, 50.0, 1.0, relative_alpha=True).fit(s * w).filters for s in (1.0, 10.0)]
+    np.testing.assert_allclose(rel[1], rel[0], rtol=1e-9, atol=1e-12)
+    absolute = [eof.EOFPredictor(3, 50.0, 1.0).fit(s * w).filters for s in (1.0, 10.0)]
+    assert rel_err(absolute[1], absolute[0]) > 1e-3
+    same = eof.EOFPredictor(3, 50.0 * float(np.mean(w * w)), 1.0).fit(w).filters
+    np.testing.assert_allclose(rel[0], same, rtol=1e-9, atol=1e-12)

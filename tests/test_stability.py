@@ -118,3 +118,20 @@ def test_the_fourier_step_filter_with_ho_gain_0_is_unstable(reference_system):
     assert ev.real.min() > -1e-3 and ev.real.max() < 1.01
     assert loop_spectral_radius(system.calibration.command_matrix(ctrl), d, 0.4, 0.99, 1.7) < 1.0
     assert loop_spectral_radius(system.calibration.command_matrix(ctrl), d, 2.5, 0.99, 1.7) > 1.0  # too much gain
+
+
+def test_ho_gain_0_keeps_a_flat_dm_rms_for_3_s():
+    """The reference system (H = 5, the default sky), 3 s: the DM RMS with HO gain 0 follows
+    that with HO gain 0.4 on the same turbulence (the DM RMS itself follows the seeing's
+    fluctuations): their ratio over the last second is that of the second after the loop closed
+    within 10 % (measured 3 %). The issue measured the Fourier step filter with HO gain 0
+    creeping from 2.1 V to 3.2 V in 1.5 s."""
+    from e2e.simulate import simulate
+
+    ratio = {}
+    for ho in (0.0, 0.4):
+        cfg = config_from_dict({"controller": {"ho_gain": ho}, "loop": {"seconds": 3.0}, "seed": 11})
+        dm_rms = simulate(cfg).telemetry.scalars["dm_rms_v"]
+        ratio[ho] = np.array([np.mean(dm_rms[500:1500]), np.mean(dm_rms[2000:3000])])
+    early, late = ratio[0.0] / ratio[0.4]
+    assert late == pytest.approx(early, rel=0.10)
