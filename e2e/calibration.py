@@ -33,6 +33,7 @@ import hashlib
 import json
 import logging
 import os
+import zipfile
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from pathlib import Path
@@ -169,7 +170,7 @@ def calibrate(wfs: PyramidWFS, dm: DeformableMirror, pupil_grid: hcipy.Grid, dia
                                   data["mode_frequency_lod"])
             log.debug("calibration loaded from %s", path)
             return cal
-        except (OSError, KeyError, ValueError):
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # e.g. a truncated file
             log.warning("unreadable calibration cache %s; recalibrating", path)
     cal = _measure(wfs, dm, pupil_grid, diameter_m, cfg, reference_opd_m, key)
     if cfg.cache:

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -26,6 +28,20 @@ def progress_bar(total: int, desc: str, position: int = 0, leave: bool = True):
     disable = not (sys.stderr.isatty() or os.environ.get("PWFC_PROGRESS"))
     return tqdm(total=total, desc=desc, unit="frame", position=position, leave=leave, disable=disable,
                 dynamic_ncols=True, mininterval=0.5)
+
+
+def check_out_dir(out: str | Path) -> None:
+    """That ``out`` can be created or written, without creating it (so a failed run leaves nothing)."""
+    out = Path(out)
+    if out.exists():
+        if not out.is_dir():
+            raise UserError(f"--out '{out}' exists and is not a directory.")
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise UserError(f"--out '{out}' is not writable.")
+        return
+    parent = next(p for p in out.absolute().parents if p.exists())
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"cannot create the output folder '{out}': '{parent}' is not a writable directory.")
 
 
 def prepare_out_dir(out: str | Path) -> Path:
@@ -78,8 +94,9 @@ def cmd_simulate(args) -> int:
 
     cfg = load_system(args)
     seconds = cfg.loop.seconds if args.seconds is None else args.seconds
-    if seconds <= 0:
-        raise UserError(f"--seconds {seconds} must be > 0.")
+    if not (math.isfinite(seconds) and 0 < seconds <= 3600):
+        raise UserError(f"--seconds {seconds} is invalid: it must be a finite number of seconds in (0, 3600].")
+    check_out_dir(args.out)  # before the run, so a bad --out does not waste it
     n_frames = int(round(seconds * cfg.wfs.frame_rate_hz))
     with progress_bar(n_frames, "simulate") as bar:
         result = simulate(cfg, seconds, progress=bar.update, with_predictor=args.predictor)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+import numpy as np
 from typing import TYPE_CHECKING
 
 from .errors import PipelineInputError
@@ -101,6 +103,8 @@ def _lod_px(args) -> float | None:
 
 def _settings(args, psf) -> process.ContrastSettings:
     from . import contrast, process
+    if args.fwhm is not None and not (np.isfinite(args.fwhm) and args.fwhm > 0):
+        raise PipelineInputError(f"fwhm_px (--fwhm) = {args.fwhm!r} is invalid: it must be a finite number > 0.")
     fwhm = args.fwhm if args.fwhm is not None else contrast.measure_fwhm(psf)
     return process.ContrastSettings(
         fwhm_px=fwhm, pxscale_arcsec=args.pxscale, starphot=args.starphot, sigma=args.sigma,

@@ -12,6 +12,14 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from . import adi, contrast
+from .errors import PipelineInputError
+
+# the settings a user gives, with their command-line option: (field, option, kind, lower bound)
+_CHECKS = (("fwhm_px", "--fwhm", float, 0.0), ("pxscale_arcsec", "--pxscale", float, 0.0),
+           ("starphot", "--starphot", float, 0.0), ("sigma", "--sigma", float, 0.0),
+           ("nbranch", "--nbranch", int, 1), ("fc_snr", "--fc-snr", float, 0.0),
+           ("lod_px", "--wavelength/--diameter", float, 0.0), ("outer_lod", "--outer-lod", float, 0.0),
+           ("crop_radius_px", "--crop", int, 1), ("nproc", "--nproc", int, 1))
 
 
 @dataclass
@@ -41,6 +49,19 @@ class ContrastSettings:
     imlib: str = "vip-fft"
     interpolation: str = "lanczos4"
     nproc: int = 1
+
+    def __post_init__(self):
+        """Every number finite and in range, before any work: one sentence naming the setting."""
+        for name, option, kind, low in _CHECKS:
+            value = getattr(self, name)
+            if value is None and name in ("lod_px", "crop_radius_px"):
+                continue
+            ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
+                and np.isfinite(value) and (value >= low if kind is int else value > low) \
+                and (kind is float or float(value).is_integer())
+            if not ok:
+                what = f"an integer >= {low}" if kind is int else "a finite number > 0"
+                raise PipelineInputError(f"{name} ({option}) = {value!r} is invalid: it must be {what}.")
 
     def crop_radius(self) -> int | None:
         """Crop radius (px) around the star, or None for the whole frame."""

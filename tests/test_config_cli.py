@@ -35,6 +35,11 @@ BAD_CONFIGS = {
     "float for an int": "[telescope]\npupil_pixels = 80.5\n",
     "even spatial order": "[controller]\nspatial_order = 2\n",
     "guide star disagrees": "[wfs]\nguide_star_mag_h = 5.0\n[target]\nmag_h = 7.0\n",
+    "infinite number": "[controller]\nretrain_every_s = inf\n",
+    "nan r0": "[atmosphere]\nr0_m = nan\n",
+    "nan wind direction": "[atmosphere]\nwind_direction_deg = [nan]\n",
+    "frozen fraction above 1": "[atmosphere]\nfrozen_fraction = 1.5\n",
+    "underdetermined EOF": "[predictor]\nkind = \"eof\"\ntraining_frames = 2000\n",
 }
 
 
@@ -175,3 +180,37 @@ def test_an_underdetermined_eof_is_refused_at_load_time():
         config_from_dict({"controller": {"kind": "eof", "order": 10, "spatial_order": 3, "training_frames": 80}})
     config_from_dict({"predictor": {"kind": "eof", "order": 10, "training_frames": 3491}})  # determined: allowed
     config_from_dict({"predictor": {"kind": "rlmmse", "order": 10, "training_frames": 2000}})  # recursive: its own ridge
+
+
+@pytest.mark.parametrize("seconds", ["nan", "inf", "0", "-1", "1e9"])
+def test_simulate_refuses_bad_seconds_before_any_work(seconds, tmp_path):
+    out = tmp_path / "run"
+    proc = run_pwfc("simulate", str(ROOT / "configs" / "keck_pywfs.toml"), "--out", str(out), "--seconds", seconds)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [proc.stderr.strip()]
+    assert "--seconds" in proc.stderr and "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_simulate_checks_its_output_folder_before_the_run(tmp_path):
+    """A long run (1000 s) with an --out that is a file stops at once, not after the run."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    for out in (blocker, blocker / "sub"):
+        proc = run_pwfc("simulate", str(ROOT / "configs" / "keck_pywfs.toml"), "--out", str(out), "--seconds", "1000")
+        assert proc.returncode == 2 and ("--out" in proc.stderr or "cannot create" in proc.stderr), proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1
+    assert blocker.read_text() == "x"
+
+
+def test_a_corrupt_calibration_cache_is_recomputed(tmp_path, monkeypatch):
+    """A truncated cache file (a killed write, a full disk) is not a crash: it is recalibrated."""
+    from e2e.calibration import cache_dir
+    from e2e.system import build_system
+
+    cfg = config_from_dict(tiny_dict())
+    key = build_system(cfg).calibration.key
+    path = cache_dir() / f"calibration-{key}.npz"
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) // 3])
+    again = build_system(cfg)
+    assert again.calibration.key == key and again.calibration.im.shape[1] == 40

@@ -84,6 +84,15 @@ def test_contrast_pair_writes_the_gain(files, tmp_path):
     ({"--cube": "cube_nan"}, "NaN"),
     ({"--starphot": 1.0}, "starphot = 1 is probably not the star's flux"),
     ({"--wavelength": 3.8e-6}, "both --wavelength and --diameter"),
+    ({"--fwhm": 0.0, "--wavelength": 3.8e-6, "--diameter": 10.95}, "fwhm_px (--fwhm) = 0.0 is invalid"),
+    ({"--fwhm": "nan"}, "fwhm_px (--fwhm) = nan is invalid"),
+    ({"--outer-lod": "nan", "--wavelength": 3.8e-6, "--diameter": 10.95}, "outer_lod (--outer-lod) = nan"),
+    ({"--wavelength": 0.0, "--diameter": 10.95}, "wavelength must be a positive number"),
+    ({"--sigma": -1.0}, "sigma (--sigma) = -1.0 is invalid"),
+    ({"--nbranch": 0}, "nbranch (--nbranch) = 0 is invalid"),
+    ({"--fc-snr": "nan"}, "fc_snr (--fc-snr) = nan is invalid"),
+    ({"--nproc": 0}, "nproc (--nproc) = 0 is invalid"),
+    ({"--pxscale": "inf"}, "pxscale_arcsec (--pxscale) = inf is invalid"),
 ])
 def test_bad_inputs_give_one_clear_line_and_exit_status_2(files, tmp_path, capsys, bad, message):
     over = {k: (files[v] if isinstance(v, str) and v in files else

@@ -168,3 +168,19 @@ def test_simulate_with_predictor_trains_on_the_integrator_then_swaps():
     assert s["predictor"]["n_frames"] > 100
     with pytest.raises(ConfigError, match="predictor"):
         simulate(config_from_dict(tiny_dict()), with_predictor=True)
+
+
+def test_an_eof_fit_that_cannot_be_made_is_a_user_error():
+    """alpha = 0 on degenerate telemetry (an actuator that never moves): Eq. 4 has no solution; the
+    run stops with one sentence (exit 2, not retried by a campaign), not a LinAlgError."""
+    from e2e.config import ControllerConfig
+    from e2e.control.predictive import PredictiveController
+    from e2e.errors import UserError
+
+    ij = np.array([[0, 0], [0, 1], [1, 0]])
+    cfg = ControllerConfig(kind="eof", order=2, alpha=0.0, lag=1.0, training_frames=50)
+    ctrl = PredictiveController(cfg, ij, 1000.0)
+    rng = np.random.default_rng(0)
+    with pytest.raises(UserError, match="cannot be fitted on its .* training frames with alpha = 0"):
+        for _ in range(60):
+            ctrl.observe(np.zeros(3), np.array([rng.standard_normal(), rng.standard_normal(), 0.0]))

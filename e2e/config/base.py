@@ -23,7 +23,7 @@ class ConfigError(UserError, ValueError):
 class Section(BaseModel):
     """Base of every config section: strict types, no unknown keys, immutable."""
 
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, validate_default=True)
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, validate_default=True, allow_inf_nan=False)
 
 
 def _field_path(loc: tuple) -> str:

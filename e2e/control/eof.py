@@ -30,6 +30,10 @@ from . import regressors as reg
 _FREQ_CHUNK = 16  # frequencies per DFT matmul in lagged_covariances
 
 
+class FitError(ValueError):
+    """Eq. 4 cannot be solved on these data with this alpha (the regressor covariance is singular)."""
+
+
 # --------------------------------------------------------------------------- lagged covariances
 def _fft_cost(length: int, n_lags: int, m: int) -> float:
     """Flops per frame per ``m^2`` of the block-FFT scheme with segments of FFT length ``length``."""
@@ -219,7 +223,7 @@ def _solve_spd(matrix: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     try:
         factor = scipy.linalg.cho_factor(matrix, lower=True, overwrite_a=True, check_finite=False)
     except np.linalg.LinAlgError:
-        raise ValueError(
+        raise FitError(
             "The regressor covariance D D^T + alpha I is not positive definite: increase alpha or the training length."
         ) from None
     return scipy.linalg.cho_solve(factor, rhs, overwrite_b=True, check_finite=False)
@@ -265,7 +269,7 @@ def _local_filters(auto: dict, cross: np.ndarray, order: int, alpha: float, neig
     try:
         np.linalg.cholesky(gram)
     except np.linalg.LinAlgError:
-        raise ValueError(
+        raise FitError(
             "A per-actuator regressor covariance is not positive definite: increase alpha or the training length."
         ) from None
     return np.linalg.solve(gram, rhs.reshape(m, n_reg, 1))[..., 0]

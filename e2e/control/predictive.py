@@ -28,7 +28,8 @@ import time
 import numpy as np
 
 from ..config.system import ControllerConfig
-from .eof import EOFPredictor
+from ..errors import UserError
+from .eof import EOFPredictor, FitError
 from .pol import RingBuffer
 from .regressors import lag_frames
 from .rlmmse import RLMMSEPredictor
@@ -97,7 +98,11 @@ class PredictiveController:
     def fit(self) -> None:
         """Fit EOF (Eq. 4) on the latest ``training_frames`` stored frames and enable it."""
         t0 = time.perf_counter()
-        self.predictor.fit(self.buffer.latest())
+        try:
+            self.predictor.fit(self.buffer.latest())
+        except FitError as exc:  # follows from the config (alpha, training): the user's to fix
+            raise UserError(f"the EOF predictor cannot be fitted on its {len(self.buffer)} training frames "
+                            f"with alpha = {self.cfg.alpha:g}: {exc}") from None
         self.fit_seconds.append(time.perf_counter() - t0)
         self.enabled = True
         self._since_fit = 0
