@@ -81,10 +81,11 @@ def test_calibration_key_follows_the_code(monkeypatch):
 
 
 def test_bright_star_on_the_reference_system_reaches_the_papers_strehl():
-    """Paper (Bond et al. 2020): Strehl above 65 % in H for H = 5 with the Keck PyWFS."""
+    """Paper (Bond et al. 2020): Strehl above 65 % in H for H = 5 with the Keck PyWFS; measured
+    0.80 here (32 modulation points, rcond 0.05): the bound is 0.75, a regression margin."""
     cfg = config_from_dict({"wfs": {"guide_star_mag_h": 5.0}, "loop": {"seconds": 0.3}})
     summary = simulate(cfg).summary
-    assert summary["strehl_h_median"] > 0.6
+    assert summary["strehl_h_median"] > 0.75
     assert summary["cl_full_nm_median"] >= summary["cl_filt_nm_median"]
 
 

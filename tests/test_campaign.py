@@ -6,6 +6,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from e2e.config import ConfigError
@@ -132,8 +133,23 @@ def test_outputs_of_a_campaign(two_runs):
 
 
 def test_same_summary_whatever_the_number_of_workers(two_runs):
+    """The same summary, and the same cubes and telemetry bit for bit, with 1 and 2 workers."""
+    from astropy.io import fits
+
     _, outs = two_runs
     assert (outs[1][0] / "summary.csv").read_text() == (outs[2][0] / "summary.csv").read_text()
+    files = sorted(p.relative_to(outs[1][0]) for p in outs[1][0].glob("*/*/*.fits"))
+    assert any(p.name == "cube.fits" for p in files) and any(p.name == "telemetry.fits" for p in files)
+    for rel in files:
+        with fits.open(outs[1][0] / rel) as a, fits.open(outs[2][0] / rel) as b:
+            for ha, hb in zip(a, b):
+                if ha.data is None:
+                    continue
+                if isinstance(ha, fits.BinTableHDU):
+                    for name in ha.columns.names:
+                        np.testing.assert_array_equal(ha.data[name], hb.data[name], err_msg=f"{rel} {name}")
+                else:
+                    np.testing.assert_array_equal(ha.data, hb.data, err_msg=str(rel))
 
 
 def test_rerun_needs_resume_and_resume_skips_complete_datasets(two_runs):

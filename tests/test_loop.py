@@ -67,14 +67,15 @@ def measured_rejection(cfg, n_frames, modes=(0, 20), white=True):
 @pytest.mark.parametrize("delay", [2.0, 1.7])
 def test_rejection_transfer_function_matches_the_formula(delay):
     """White disturbance in the controlled modes: the measured RTF is the analytic one over the
-    whole band, and it resolves the fractional delay."""
+    whole band (measured: median 0.05 %, worst bin 6 %, the Welch estimate's own scatter), and it
+    resolves the fractional delay."""
     cfg = linear_dm_config(delay)
     f, rtf = measured_rejection(cfg, 4200)
     theory = integrator_rejection(f, cfg.wfs.frame_rate_hz, 0.4, 0.99, delay)
     band = (f > 8) & (f < 495)  # the lowest bins see the window leak the steep RTF
     log_err = np.abs(np.log10(rtf[band] / theory[band]))
-    assert np.median(log_err) < 0.05  # 12 %
-    assert np.max(log_err) < 0.25
+    assert np.median(log_err) < 0.005  # 1.2 %
+    assert np.max(log_err) < 0.06  # 15 %
     peak = f[band][np.argmax(rtf[band])]
     assert abs(peak - f[band][np.argmax(theory[band])]) < 20
     other = integrator_rejection(f, cfg.wfs.frame_rate_hz, 0.4, 0.99, 3.7 - delay)
@@ -92,28 +93,41 @@ def test_rejection_of_frozen_flow_turbulence_follows_the_formula():
     assert np.median(np.abs(np.log10(rtf[band] / theory[band]))) < 0.15
 
 
-def test_vibration_line_appears_at_its_frequency_with_the_rejected_amplitude():
-    amplitude_mas = 4.0
-    cfg = linear_dm_config(1.7, seconds=2.2, vibration={"frequency_hz": 60.0, "amplitude_mas": amplitude_mas,
-                                                          "axis_deg": 0.0},
-                           atmosphere={"mode": "sky", "profile": "single", "r0_m": 5.0, "wind_speed_mps": 5.0})
+def vibration_amplitude_mas(gain: float, frequency_hz: float, amplitude_mas: float = 4.0, n_frames: int = 2200):
+    """Amplitude (mas) of the residual tip at ``frequency_hz`` (a lock-in on the true residual's
+    tilt) with a tip line of ``amplitude_mas`` on sky and the integrator at ``gain``."""
+    cfg = linear_dm_config(1.7, gain=gain, seconds=n_frames / 1000,
+                           vibration={"frequency_hz": frequency_hz, "amplitude_mas": amplitude_mas, "axis_deg": 0.0},
+                           atmosphere={"mode": "sky", "profile": "single", "r0_m": 50.0, "wind_speed_mps": 5.0})
     system = build_system(cfg)
     loop = make_loop(cfg, system)
     x = np.asarray(system.grid.x)[system.support]
     w = system.weights
-    tilts = []
-    for _ in range(2200):
+    xc = x - w @ x
+    tilts, times = [], []
+    for _ in range(n_frames):
         loop.step()
-        r = loop.residual_opd_m[system.support]
-        xc = x - w @ x
-        tilts.append((w @ (r * xc)) / (w @ (xc * xc)))  # rad of tilt
-    tilts = np.array(tilts[200:]) / (np.pi / 180 / 3600 / 1000)  # mas
-    f, p = welch(tilts, fs=1000.0, nperseg=1000)
-    k60 = np.argmin(np.abs(f - 60))
-    assert np.argmax(p[5:]) + 5 == k60
-    measured_amp = np.sqrt(2 * p[k60] * (f[1] - f[0]) * 1.5)  # Hann window: 1.5 x bin width
-    expected = amplitude_mas * np.sqrt(integrator_rejection(np.array([60.0]), 1000.0, 0.4, 0.99, 1.7)[0])
-    assert measured_amp == pytest.approx(expected, rel=0.25)
+        tilts.append((w @ (loop.residual_opd_m[system.support] * xc)) / (w @ (xc * xc)))  # rad of tilt
+        times.append(loop.last["time_s"])
+    tilts = np.array(tilts[200:]) / (np.pi / 180 / 3600 / 1000)  # mas, after the loop closed
+    t = np.array(times[200:])
+    n_cycles = int(len(t) * frequency_hz / 1000)  # whole periods: the lock-in has no leakage
+    keep = slice(0, int(round(n_cycles * 1000 / frequency_hz)))
+    return 2 * np.abs(np.mean(tilts[keep] * np.exp(-2j * np.pi * frequency_hz * t[keep])))
+
+
+def test_vibration_line_is_rejected_as_the_formula_says():
+    """A 10 Hz tip line (where the integrator rejects strongly): closed-loop over open-loop (gain 0)
+    amplitude is sqrt(RTF(10 Hz)) = 0.154 for g = 0.4 and 1.7 frames, within 5 % (measured 0.8 %
+    off); an open loop (ratio 1) or a gain off by 25 % would miss it (the delay is tested by the
+    rejection transfer function above: at 10 Hz it barely matters)."""
+    open_loop = vibration_amplitude_mas(0.0, 10.0)
+    assert open_loop == pytest.approx(4.0, rel=0.02)  # the line itself, on sky
+    closed = vibration_amplitude_mas(0.4, 10.0)
+    expected = np.sqrt(integrator_rejection(np.array([10.0]), 1000.0, 0.4, 0.99, 1.7)[0])
+    assert closed / open_loop == pytest.approx(expected, rel=0.05)
+    wrong_gain = np.sqrt(integrator_rejection(np.array([10.0]), 1000.0, 0.3, 0.99, 1.7)[0])
+    assert abs(wrong_gain / expected - 1) > 0.2  # the test can tell the gain
 
 
 def _run(overrides, seconds=0.25):

@@ -40,6 +40,8 @@ def naco_curve(naco, naco_settings):
 
 
 def test_pipeline_curve_equals_vip_contrast_curve_called_directly(naco, naco_curve):
+    """Wiring only: our pipeline calls the same VIP function, so this checks the settings and the
+    crop we pass, not the physics (that is the injection-recovery and noise-only tests below)."""
     cube, angles, psf = naco
     c = 50  # star pixel of the 101 x 101 NACO frames
     cropped = np.array(cube[:, c - CROP:c + CROP + 1, c - CROP:c + CROP + 1], dtype=float)

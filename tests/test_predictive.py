@@ -44,19 +44,28 @@ def run_pol(cfg, n_frames, lag, in_controlled_modes=False):
     return np.array(pols)[100:], np.array(truth)[100:]
 
 
+def pol_fit(pol, truth):
+    """Per-mode regression slopes of the POL on the truth, and the relative error."""
+    return np.sum(pol * truth, 0) / np.sum(truth * truth, 0), np.linalg.norm(pol - truth) / np.linalg.norm(truth)
+
+
 @pytest.mark.parametrize("delay", [2.0, 1.7])
-def test_pol_matches_the_true_turbulence_when_lag_equals_delay(delay):
-    pol, truth = run_pol(pol_config(delay), 800, delay)
-    corr = np.corrcoef(pol.ravel(), truth.ravel())[0, 1]
-    assert corr > 0.95
-    # without the aliasing of the uncontrolled modes the reconstruction is nearly exact, and a
-    # wrong lag reconstructs the turbulence worse
-    pol, truth = run_pol(pol_config(delay), 800, delay, in_controlled_modes=True)
+@pytest.mark.parametrize("gains", [{"ho_gain": 1.0}, {"ho_gain": 0.3, "cutoff_lod": 2.0}], ids=["unit", "ho0.3"])
+def test_pol_reconstructs_the_true_turbulence_mode_by_mode(delay, gains):
+    """With the lag equal to the delay, in the controlled modes (the turbulence restricted to them,
+    nothing aliases): every mode's regression slope is 1 within 1 % and the relative error below
+    2e-3 (measured 1e-4 with unit gains, 3e-4 with HO gain 0.3 at CoF 2, which makes 21 of the 30
+    controlled modes HO: the POL must not carry the CM's modal gains); a wrong lag is 30x worse
+    (measured 0.011). With the whole turbulence, the uncontrolled modes alias into the controlled
+    ones: median slope 0.95, error 0.25 (measured)."""
+    cfg = pol_config(delay, controller=gains)
+    slopes, err = pol_fit(*run_pol(cfg, 800, delay, in_controlled_modes=True))
+    assert np.all(np.abs(slopes - 1) < 0.01) and err < 2e-3
     wrong = 1.0 if delay == 2.0 else 2.7
-    pol_w, truth_w = run_pol(pol_config(delay), 800, wrong, in_controlled_modes=True)
-    err = np.linalg.norm(pol - truth) / np.linalg.norm(truth)
-    err_w = np.linalg.norm(pol_w - truth_w) / np.linalg.norm(truth_w)
-    assert err_w > 1.5 * err
+    _, err_wrong = pol_fit(*run_pol(cfg, 800, wrong, in_controlled_modes=True))
+    assert err_wrong > 30 * err
+    slopes, err = pol_fit(*run_pol(cfg, 800, delay))
+    assert 0.9 < np.median(slopes) < 1.0 and err < 0.3
 
 
 def test_eof_on_one_frozen_layer_beats_no_prediction():
@@ -126,7 +135,9 @@ def test_simulate_trains_then_switches_and_reports_both_parts(kind):
     assert not on[:150 + settle].any() and on[-50:].all()
     assert 150 + settle <= s["switch_frame"] <= 160 + settle
     assert s["integrator"]["n_frames"] > 0 and s["predictor"]["n_frames"] > 0
-    assert s["ratios"]["filt_median_ratio"] > 0
+    for name, key in (("filt", "cl_filt_nm"), ("ref", "cl_ref_nm"), ("residual", "residual_nm")):
+        assert s["ratios"][f"{name}_median_ratio"] == pytest.approx(
+            s["integrator"][f"{key}_median"] / s["predictor"][f"{key}_median"], rel=1e-12)
 
 
 def test_swap_in_the_middle_of_a_run_changes_the_command_matrix():

@@ -37,7 +37,8 @@ def setup32():
 
 
 def test_same_sampling_as_hcipy_is_the_same_computation(setup32, rng):
-    """With HCIPy's own focal sampling (q = 3 here) our FFT kernel reproduces its images."""
+    """With HCIPy's own focal sampling (q = 3 here) our FFT kernel reproduces its images to 3e-6
+    of the peak (measured 6e-7: complex64 rounding)."""
     grid, aperture, out_grid, reference, pwfs, sep_px = setup32
     q = int(pwfs.focal_grid.shape[0]) // 32
     ours = FastModulatedPyramid(grid, WL, sep_px * D / 32, 5 * WL / D, 12, fft_pixels=q * 32,
@@ -46,7 +47,7 @@ def test_same_sampling_as_hcipy_is_the_same_computation(setup32, rng):
         wf = hcipy.Wavefront(aperture * np.exp(1j * random_phase(grid, rng, rms_rad=rms)), WL)
         ref = sum(o.power for o in reference.forward(wf)) / 12
         mine = ours.forward(wf)
-        assert np.abs(mine - ref).max() < 1e-5 * ref.max()
+        assert np.abs(mine - ref).max() < 3e-6 * ref.max()
 
 
 def _bin(image, b):
@@ -54,27 +55,33 @@ def _bin(image, b):
     return image.reshape(m, b, m, b).sum(axis=(1, 3))
 
 
-@pytest.fixture(scope="module")
-def setup80():
+def make_setup80(steps=12):
     n, sep_px = 80, 88
     grid = hcipy.make_pupil_grid(n, D)
     aperture = keck_aperture(grid)
     out_grid = hcipy.make_pupil_grid(2 * sep_px, 2 * sep_px * D / n)
-    reference, _ = hcipy_reference(grid, sep_px * D / n, out_grid)
-    ours = FastModulatedPyramid(grid, WL, sep_px * D / n, 5 * WL / D, 12, fft_pixels=fft_size(3.0 * n, 2 * sep_px),
+    reference, _ = hcipy_reference(grid, sep_px * D / n, out_grid, steps=steps)
+    ours = FastModulatedPyramid(grid, WL, sep_px * D / n, 5 * WL / D, steps, fft_pixels=fft_size(3.0 * n, 2 * sep_px),
                                 output_pixels=2 * sep_px)
     return grid, aperture, reference, ours
 
 
-def test_default_sampling_detector_images_within_one_percent_of_hcipy(setup80, rng):
-    """The default focal sampling (3) against HCIPy on the reference 80-px Keck pupil:
-    detector images (binned 2 x 2 onto the 40-px PyWFS) agree to 1 % of the peak."""
-    grid, aperture, reference, ours = setup80
+@pytest.fixture(scope="module")
+def setup80():
+    return make_setup80()
+
+
+@pytest.mark.parametrize("steps", [12, 32])
+def test_default_sampling_detector_images_equal_hcipy(steps, rng):
+    """The default focal sampling (3) against HCIPy on the reference 80-px Keck pupil, at HCIPy's
+    12 and our 32 modulation points: detector images (binned 2 x 2 onto the 40-px PyWFS) agree
+    to 3e-6 of the peak (measured 2.5e-7 and 3.2e-7)."""
+    grid, aperture, reference, ours = make_setup80(steps)
     for rms in (0.0, 0.5, 1.5):
         wf = hcipy.Wavefront(aperture * np.exp(1j * random_phase(grid, rng, rms_rad=rms)), WL)
-        ref = _bin(np.asarray(sum(o.power for o in reference.forward(wf)) / 12).reshape(176, 176), 2)
+        ref = _bin(np.asarray(sum(o.power for o in reference.forward(wf)) / steps).reshape(176, 176), 2)
         mine = _bin(np.asarray(ours.forward(wf)).reshape(176, 176), 2)
-        assert np.abs(mine - ref).max() < 0.01 * ref.max()
+        assert np.abs(mine - ref).max() < 3e-6 * ref.max()
 
 
 def test_interaction_matrix_columns_correlate_with_hcipy(setup80):

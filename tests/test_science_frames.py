@@ -57,7 +57,9 @@ def test_frame_counts_match_magnitude_zero_point_throughput_itime_coadds(grid, a
     acc.add(cam.snapshot(np.zeros(grid.size)))
     dn = acc.frame(np.random.default_rng(1)).sum()
     expected = photons_per_s(band, 6.5, cam.geometric_area_m2, 0.4) * 0.2 * 50 / 4.0
-    assert dn == pytest.approx(expected, rel=0.05)  # the rest is the PSF outside the sub-array
+    # only a deficit is physical (the PSF's wings outside the sub-array: measured 0.5 % in K, 1.1 %
+    # in L'); the photon noise on 1e8 DN is 1e-4
+    assert 0.98 * expected < dn < 1.001 * expected
 
 
 def test_lband_background_matches_the_sky_and_a_grey_body(grid, aperture):

@@ -62,7 +62,7 @@ def test_low_q_vortex_is_accurate_for_charge_2(grid48):
     assert np.abs(a - b).max() < 1e-4 * b.max()
 
 
-def test_flat_wavefront_on_circular_pupil_is_suppressed_below_1e6():
+def test_flat_wavefront_on_circular_pupil_is_suppressed_below_1e7():
     grid = make_pupil_grid(64)
     cam = camera(grid, circular(grid), subarray_px=64, **CLEAN)
     cam_stop = ScienceCamera.from_config(ScienceConfig(subarray_px=64, **CLEAN), TargetConfig(), grid,
@@ -71,7 +71,7 @@ def test_flat_wavefront_on_circular_pupil_is_suppressed_below_1e6():
     assert cam.lyot_stop_name == "lband_2018" and cam_stop.lyot_stop_name == "custom"
     coro = cam_stop.to_dn_per_frame(cam_stop.snapshot(np.zeros(grid.size)))
     peak_ratio = coro.max() / cam_stop.perfect_psf().max()
-    assert peak_ratio < 1e-6  # measured 2.4e-8 on this 64-px grid (docs/SCIENCE.md)
+    assert peak_ratio < 1e-7  # ideal: 0; measured 2.4e-8 on this 64-px grid, the sampling's (docs/SCIENCE.md)
 
 
 def test_keck_pupil_with_the_lband_stop_leaks_a_finite_amount():
@@ -79,7 +79,9 @@ def test_keck_pupil_with_the_lband_stop_leaks_a_finite_amount():
     cam = camera(grid, keck_aperture(grid), subarray_px=128, **CLEAN)
     coro = cam.to_dn_per_frame(cam.snapshot(np.zeros(grid.size)))
     peak_ratio = coro.max() / cam.perfect_psf().max()
-    assert 3e-3 < peak_ratio < 2e-2  # measured 8.5e-3 (central obscuration), docs/SCIENCE.md
+    # a regression band (+-20 % around the measured 8.5e-3, the central obscuration's leak,
+    # docs/SCIENCE.md), not a derived bound
+    assert peak_ratio == pytest.approx(8.5e-3, rel=0.2)
     without_vortex = camera(grid, keck_aperture(grid), subarray_px=128, coronagraph=False,
                             lyot_stop="lband_2018", **CLEAN)
     assert coro.sum() < 0.1 * without_vortex.to_dn_per_frame(without_vortex.snapshot(np.zeros(grid.size))).sum()
