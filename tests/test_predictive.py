@@ -52,13 +52,13 @@ def pol_fit(pol, truth):
 @pytest.mark.parametrize("delay", [2.0, 1.7])
 @pytest.mark.parametrize("gains", [{"ho_gain": 1.0}, {"ho_gain": 0.3, "cutoff_lod": 2.0}], ids=["unit", "ho0.3"])
 def test_pol_reconstructs_the_true_turbulence_mode_by_mode(delay, gains):
-    """With the lag equal to the delay, in the controlled modes (the turbulence restricted to them,
-    nothing aliases): every mode's regression slope is 1 within 1 % and the relative error below
-    2e-3 (measured 1e-4 with unit gains, 3e-4 with HO gain 0.3 at CoF 2, which makes 21 of the 30
-    controlled modes HO: the POL must not carry the CM's modal gains); a wrong lag is 30x worse
-    (measured 0.011). With the whole turbulence, the uncontrolled modes alias into the controlled
-    ones: median slope 0.95, error 0.25 (measured)."""
-    cfg = pol_config(delay, controller=gains)
+    """The unbiased POL (``pol_modal_gains = false``, unit modal gains), the lag equal to the delay,
+    in the controlled modes (the turbulence restricted to them, nothing aliases): every mode's
+    regression slope is 1 within 1 % and the relative error below 2e-3 (measured 1e-4 with unit
+    gains, 3e-4 with HO gain 0.3 at CoF 2, which makes 21 of the 30 controlled modes HO); a wrong
+    lag is 30x worse (measured 0.011). With the whole turbulence, the uncontrolled modes alias
+    into the controlled ones: median slope 0.95, error 0.25 (measured)."""
+    cfg = pol_config(delay, controller={**gains, "pol_modal_gains": False})
     slopes, err = pol_fit(*run_pol(cfg, 800, delay, in_controlled_modes=True))
     assert np.all(np.abs(slopes - 1) < 0.01) and err < 2e-3
     wrong = 1.0 if delay == 2.0 else 2.7
@@ -66,6 +66,18 @@ def test_pol_reconstructs_the_true_turbulence_mode_by_mode(delay, gains):
     assert err_wrong > 30 * err
     slopes, err = pol_fit(*run_pol(cfg, 800, delay))
     assert 0.9 < np.median(slopes) < 1.0 and err < 0.3
+
+
+def test_the_filtered_pol_carries_the_modal_gains():
+    """The paper's POL (``pol_modal_gains``, the default): the LO modes are the turbulence as above,
+    the HO modes (HO gain 0.3) are not: they miss 1 - 0.3 of the residual."""
+    cfg = pol_config(2.0, controller={"ho_gain": 0.3, "cutoff_lod": 2.0})
+    assert cfg.controller.pol_modal_gains
+    pol, truth = run_pol(cfg, 800, 2.0, in_controlled_modes=True)
+    ho = build_system(cfg).calibration.modal_gains(cfg.controller)[:30] < 1
+    lo_err = np.linalg.norm(pol[:, ~ho] - truth[:, ~ho]) / np.linalg.norm(truth[:, ~ho])
+    ho_err = np.linalg.norm(pol[:, ho] - truth[:, ho]) / np.linalg.norm(truth[:, ho])
+    assert lo_err < 2e-3 and ho_err > 30 * lo_err
 
 
 def test_eof_on_one_frozen_layer_beats_no_prediction():

@@ -228,10 +228,12 @@ class ControllerConfig(Section):
         "POL frames used to train the predictor (paper: 60 000 = 1 min for EOF, a few 1000 for RLMMSE)"))
     retrain_every_s: float = Field(0.0, ge=0, description="retrain EOF on the latest frames every so many s; 0 = never")
     forgetting: float = Field(1.0, gt=0, le=1, description="RLMMSE forgetting factor (1 = none)")
-    pol_modal_gains: bool = Field(False, description=(
-        "reconstruct the POL residual with the CM's LO/HO modal gains, as the paper's text reads "
-        "(its HO part is then wrong by 1 - ho_gain, and ho_gain = 0 makes a predictor feed on its own "
-        "HO commands); default false: the controlled modes at unit gain, the turbulence estimate"))
+    pol_modal_gains: bool = Field(True, description=(
+        "reconstruct the POL residual with the CM's LO/HO modal gains, as the paper does (\"the filtered "
+        "POL DM commands\", Sec. 3.2.1): with HO gain 0 the HO modes are then neither controlled nor "
+        "predicted, and the full ratios are 1.0 as in Table 1. false: the controlled modes at unit gain, "
+        "an unbiased estimate of the turbulence, which lets a predictor control modes the integrator "
+        "leaves alone"))
     train_on: Literal["pol", "closed_loop"] = Field("pol", description=(
         "train on POL commands (paper) or on closed-loop residuals (its proposed cure for the 60 Hz peak)"))
 
