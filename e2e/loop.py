@@ -75,11 +75,11 @@ class ClosedLoop:
         self._remove_ptt = cfg.atmosphere.remove_ptt
         self._k_h = 2 * np.pi / cfg.wfs.wavelength_m
         self._v2um = cfg.dm.volts_to_opd_um
-        self._pol_cm = system.cm if pol_cm is None else pol_cm
+        self.pol_cm = system.cm if pol_cm is None else pol_cm  # the POL reconstructor (m, n_slopes)
         # CL_ref: one reference CM for every controller of the run; when it is the POL
         # reconstructor (unit modal gains), its stream is the POL residual, computed anyway
-        ref = self._pol_cm if reference_cm is None else reference_cm
-        self._ref_is_pol = ref is self._pol_cm or np.array_equal(ref, self._pol_cm)
+        ref = self.pol_cm if reference_cm is None else reference_cm
+        self._ref_is_pol = ref is self.pol_cm or np.array_equal(ref, self.pol_cm)
         self._ref_cm = None if self._ref_is_pol else ref
         self._slope_basis = row_space_basis(system.calibration.reconstructor)
         self.set_command_matrix(system.cm)
@@ -97,7 +97,7 @@ class ClosedLoop:
     def set_command_matrix(self, cm: np.ndarray) -> None:
         """The controller's CM (e.g. the predictor's modal gains after a swap); CM_full and the
         POL reconstructor stay. One stacked reconstruction per frame gives all three."""
-        matrices = [cm, self.system.cm_full, self._pol_cm] + ([] if self._ref_is_pol else [self._ref_cm])
+        matrices = [cm, self.system.cm_full, self.pol_cm] + ([] if self._ref_is_pol else [self._ref_cm])
         self.reconstruction = StackedReconstruction(self._slope_basis, matrices)
 
     def set_controller(self, controller: Controller, cm: np.ndarray | None = None) -> None:

@@ -34,6 +34,7 @@ from .loop import ClosedLoop
 from .rng import rng_for
 from .science import ScienceCamera, segment_schedule, snapshot_times_s
 from .simulate import make_loop, part_ratios, settle_frames, settled, stream_statistics, telemetry_header
+from .stability import predictor_loop_radius
 from .system import AOSystem, build_system
 from .telemetry import Telemetry
 from .telescope import KECK_DIAMETER_M
@@ -110,6 +111,7 @@ class Observation:
         self._last_pa = None
         self.psf_samples: list[np.ndarray] = []
         self.training_frames_run = 0
+        self.predictor_radius = None
 
     # -- helpers ------------------------------------------------------------------------------
     def _header(self, controller: str) -> dict:
@@ -224,6 +226,10 @@ class Observation:
                     self._run_ao(self.n_ao, None)
                     self.training_frames_run += self.n_ao
                 self.loop.set_controller(self.predictor, self.predictor_cm)
+                self.predictor_radius = predictor_loop_radius(self.predictor, self.loop, self.predictor_cm)
+                if self.predictor_radius is not None and self.predictor_radius >= 1.0:
+                    log.warning("the loop with the fitted predictor is unstable (spectral radius %.4f)",
+                                self.predictor_radius)
                 for _ in range(cfg.observation.drop_frames):
                     self.science_frame(None)
                 pred = halves["predictor"] = self._new_half("predictor")
@@ -268,6 +274,7 @@ class Observation:
             "snapshots_per_science_frame": self.n_snap,
             "training_ao_frames_outside_science": self.training_frames_run,
             "predictor_fit_seconds": getattr(self.predictor, "fit_seconds", []),
+            "predictor_loop_spectral_radius": self.predictor_radius,
             "strehl_offaxis_psf": cam.strehl(psf, perfect),
             "turbulence_repeats_after_s": self.loop.atmosphere.repeats_after_s,
             "frozen_fraction": self.cfg.atmosphere.frozen_fraction,

@@ -15,6 +15,7 @@ from .control import LeakyIntegrator
 from .control.predictive import make_controller
 from .loop import ClosedLoop
 from .rng import rng_for
+from .stability import predictor_loop_radius
 from .system import AOSystem, build_system
 from .telemetry import Telemetry
 from .telescope import KECK_DIAMETER_M
@@ -162,7 +163,9 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
         pred = stream_statistics(telemetry.scalars, settled(on, settle))
         summary.update(integrator=integ, predictor=pred, ratios=part_ratios(integ, pred),
                        switch_frame=int(np.argmax(on)) if on.any() else None,
-                       predictor_fit_seconds=getattr(predictor_object, "fit_seconds", []))
+                       predictor_fit_seconds=getattr(predictor_object, "fit_seconds", []),
+                       predictor_loop_spectral_radius=predictor_loop_radius(
+                           predictor_object, loop, swap[1] if swap else system.cm) if on.any() else None)
         if not on.any():
             log.warning("the predictor was not trained within the run (%d frames, %d training frames): "
                         "only the integrator ran", n_frames, predicting.training_frames)

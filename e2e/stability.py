@@ -6,12 +6,16 @@ updates ``V(t) = k V(t-1) - g CM D [(1 - f) V(t-n) + f V(t-n-1)]``, with ``D`` t
 interaction matrix (slopes per volt of each actuator, noise-free and linear) and ``CM`` the
 controller's command matrix. In the state ``x(t) = [V(t-1), ..., V(t-n-1)]`` this is
 ``x(t+1) = A x(t)`` with the companion matrix ``A``; the loop is stable when the spectral radius
-of ``A`` is below 1 (the turbulence only drives it; it does not change ``A``). Only the leaky
-integrator is analysed: a predictor's filter is learnt from data and changes the loop.
+of ``A`` is below 1 (the turbulence only drives it; it does not change ``A``).
+
+With a predictor, the loop also feeds back through the POL commands it predicts from
+(:func:`predictive_loop_operator`): its stability depends on the filter learnt from the data, so
+it is evaluated for each fitted filter (a matrix-free operator, its largest eigenvalues by ARPACK).
 """
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse.linalg import LinearOperator, eigs
 
 from .dm import DeformableMirror
 from .pywfs import PyramidWFS
@@ -58,3 +62,69 @@ def spectral_radius(a: np.ndarray) -> float:
 def loop_spectral_radius(cm: np.ndarray, d: np.ndarray, gain: float, leak: float, delay_frames: float) -> float:
     """Spectral radius of the integrator loop (below 1: stable)."""
     return spectral_radius(loop_matrix(cm, d, gain, leak, delay_frames))
+
+
+def _interpolated(history: np.ndarray, lag_frames: float) -> np.ndarray:
+    """V(t - lag) from ``history[i] = V(t - 1 - i)``, linear between whole frames (as
+    :meth:`e2e.control.pol.CommandHistory.at_lag`)."""
+    n = int(np.floor(lag_frames))
+    f = lag_frames - n
+    return history[n - 1] if f == 0 else (1 - f) * history[n - 1] + f * history[n]
+
+
+def predictive_loop_operator(predict, order: int, lag_frames: float, law: str, mixing: float, gain: float,
+                             leak: float, cm: np.ndarray, cm_pol: np.ndarray, d: np.ndarray,
+                             delay_frames: float) -> LinearOperator:
+    """The loop with a linear predictor as an operator ``x(t) -> x(t+1)``.
+
+    The state is ``x(t) = [V(t-1), ..., V(t-p), w(t-1), ..., w(t-order+1)]`` (DM commands, then
+    POL commands). Each frame, as ``e2e.loop`` runs it (no turbulence, no noise): the WFS sees
+    ``V(t - delay)``, ``r = CM D V(t - delay)``, the POL is ``w(t) = V(t - lag) - CM_pol D V(t -
+    delay)``, ``V_pred = predict(h)`` (``h`` the latest ``order`` POL frames, most recent last:
+    :meth:`e2e.control.eof.EOFPredictor.predict`, a linear map), and the law: ``mix`` (Eq. 8)
+    ``m V_pred + (1 - m)(k V(t-1) - g r)``, ``integral`` ``(k - g) V(t-1) + g V_pred``, ``open``
+    ``V_pred``.
+    """
+    m = cm.shape[0]
+    depth = int(np.ceil(max(delay_frames, lag_frames))) + 1
+    order = int(order)
+    loop_gain, pol_gain = np.asarray(cm, float) @ d, np.asarray(cm_pol, float) @ d
+    size = m * (depth + order - 1)
+
+    def step(x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float).ravel()
+        v_hist = x[:depth * m].reshape(depth, m)
+        w_hist = x[depth * m:].reshape(order - 1, m)
+        seen = _interpolated(v_hist, delay_frames)
+        r = loop_gain @ seen
+        w = _interpolated(v_hist, lag_frames) - pol_gain @ seen
+        v_pred = predict(np.vstack([w_hist[::-1], w[None, :]]))
+        if law == "mix":
+            v = mixing * v_pred + (1 - mixing) * (leak * v_hist[0] - gain * r)
+        elif law == "integral":
+            v = (leak - gain) * v_hist[0] + gain * v_pred
+        else:
+            v = v_pred
+        return np.concatenate([v, v_hist[:-1].ravel(), w, w_hist[:-1].ravel()])
+
+    return LinearOperator((size, size), matvec=step, dtype=float)
+
+
+def operator_spectral_radius(operator: LinearOperator, tol: float = 1e-6) -> float:
+    """Largest eigenvalue modulus of a linear operator (ARPACK, a few eigenvalues)."""
+    values = eigs(operator, k=4, which="LM", return_eigenvectors=False, tol=tol, maxiter=20000)
+    return float(np.max(np.abs(values)))
+
+
+def predictor_loop_radius(controller, loop, cm: np.ndarray) -> float | None:
+    """Spectral radius of ``loop`` driven by the fitted predictive ``controller`` (an
+    :class:`e2e.control.predictive.PredictiveController`) with its command matrix ``cm``: below 1,
+    the loop with this filter is stable. None where the model does not apply (RLMMSE, whose
+    filter keeps changing; training on closed-loop residuals)."""
+    cfg = controller.cfg
+    if cfg.kind != "eof" or cfg.train_on != "pol" or getattr(controller.predictor, "filters", None) is None:
+        return None
+    system = loop.system
+    op = predictive_loop_operator(controller.predictor.predict, cfg.order, cfg.lag, cfg.law, cfg.mixing, cfg.gain,
+                                  cfg.leak, cm, loop.pol_cm, system.zonal_im, loop.delay_frames)
+    return operator_spectral_radius(op)

@@ -48,6 +48,14 @@ class AOSystem:
         """CM_full in float32, computed once."""
         return self.calibration.cm_full.astype(np.float32)
 
+    @cached_property
+    def zonal_im(self) -> np.ndarray:
+        """The zonal interaction matrix D (slopes per volt of each actuator), measured once, for
+        the linear models of ``e2e.stability``."""
+        from .stability import zonal_interaction_matrix
+
+        return zonal_interaction_matrix(self.wfs, self.dm)
+
 
 def _calibration_key_parts(cfg: Config, reference_opd_m: np.ndarray | None) -> dict:
     wfs = cfg.wfs.model_dump(exclude={"guide_star_mag_h", "throughput", "read_noise_e", "photon_noise",

@@ -70,7 +70,8 @@ def test_pol_reconstructs_the_true_turbulence_mode_by_mode(delay, gains):
 
 def test_the_filtered_pol_carries_the_modal_gains():
     """The paper's POL (``pol_modal_gains``, the default): the LO modes are the turbulence as above,
-    the HO modes (HO gain 0.3) are not: they miss 1 - 0.3 of the residual."""
+    the HO modes (HO gain 0.3) are not: they miss 1 - 0.3 of the residual (measured relative errors
+    3e-4 in the LO modes, 0.10 in the HO modes)."""
     cfg = pol_config(2.0, controller={"ho_gain": 0.3, "cutoff_lod": 2.0})
     assert cfg.controller.pol_modal_gains
     pol, truth = run_pol(cfg, 800, 2.0, in_controlled_modes=True)
@@ -207,3 +208,14 @@ def test_an_eof_fit_that_cannot_be_made_is_a_user_error():
     with pytest.raises(UserError, match="cannot be fitted on its .* training frames with alpha = 0"):
         for _ in range(60):
             ctrl.observe(np.zeros(3), np.array([rng.standard_normal(), rng.standard_normal(), 0.0]))
+
+
+def test_simulate_reports_the_stability_of_the_loop_with_the_fitted_predictor():
+    cfg = config_from_dict(tiny_dict(
+        controller={"kind": "eof", "order": 2, "training_frames": 150, "gain": 0.3},
+        wfs={"photon_noise": False, "read_noise_e": 0.0}, loop={"seconds": 0.3, "settle_s": 0.02}))
+    s = simulate(cfg).summary
+    radius = s["predictor_loop_spectral_radius"]
+    # stable; at least (1 - m) k = 0.495, the decay of the commands in the directions the POL of
+    # the 30 controlled modes does not see (measured 0.495: the controlled ones decay faster)
+    assert (1 - 0.5) * 0.99 - 1e-6 <= radius < 1.0

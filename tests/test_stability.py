@@ -135,3 +135,65 @@ def test_ho_gain_0_keeps_a_flat_dm_rms_for_3_s():
         ratio[ho] = np.array([np.mean(dm_rms[500:1500]), np.mean(dm_rms[2000:3000])])
     early, late = ratio[0.0] / ratio[0.4]
     assert late == pytest.approx(early, rel=0.10)
+
+
+def _predictive_loop(cfg, system, filters):
+    """The real loop driven by an EOF controller with the given filter (enabled at once, its POL
+    history zero), and the matching linear operator of e2e.stability."""
+    from e2e.control.predictive import PredictiveController
+    from e2e.stability import predictive_loop_operator
+
+    pred = cfg.predictor
+    ctrl = PredictiveController(pred, system.dm.actuator_ij, cfg.wfs.frame_rate_hz)
+    ctrl.predictor.filters = filters
+    ctrl.enabled = True
+    for _ in range(pred.order):
+        ctrl.buffer.append(np.zeros(system.dm.num_actuators))
+    loop = make_loop(cfg, system, controller=ctrl, pol_controller=pred)
+    cm = system.calibration.command_matrix(pred)
+    loop.set_command_matrix(cm)
+    loop.atmosphere = NoTurbulence(system.n)
+    op = predictive_loop_operator(ctrl.predictor.predict, pred.order, pred.lag, pred.law, pred.mixing, pred.gain,
+                                  pred.leak, cm, loop.pol_cm, zonal_interaction_matrix(system.wfs, system.dm),
+                                  cfg.loop.delay_frames)
+    return loop, op
+
+
+@pytest.mark.parametrize("law", ["mix", "integral"])
+def test_predictive_loop_operator_predicts_the_loop_as_it_runs(law):
+    """A loop driven by a (random, small) linear predictor: the commands of the real loop follow
+    the matrix-free model x(t+1) = A x(t) of e2e.stability to 2e-3 of a 1 nm kick."""
+    cfg = config_from_dict(tiny_dict(wfs={"photon_noise": False, "read_noise_e": 0.0},
+                                     predictor={"kind": "eof", "num_modes": 30, "order": 3, "lag": 2.0, "law": law, "gain": 0.3,
+                                                "mixing": 0.5, "ho_gain": 0.2, "cutoff_lod": 2.0,
+                                                "training_frames": 300}))
+    system = build_system(cfg)
+    m = system.dm.num_actuators
+    rng = np.random.default_rng(2)
+    filters = np.hstack([0.8 * np.eye(m), np.zeros((m, 2 * m))]) + 0.01 * rng.standard_normal((m, 3 * m))
+    loop, op = _predictive_loop(cfg, system, filters)
+    kick = system.calibration.m2c[:, :30] @ rng.standard_normal(30) * 1.0
+    loop.history.append(kick.astype(np.float32))
+    depth = (op.shape[0] // m) - (cfg.predictor.order - 1)
+    x = np.concatenate([np.concatenate([loop.history.ago(i + 1) for i in range(depth)]), np.zeros(2 * m)])
+    for _ in range(25):
+        loop.step()
+        x = op.matvec(x)
+        assert np.linalg.norm(loop.command_v - x[:m]) < 2e-3 * np.linalg.norm(kick)
+
+
+def test_predictive_loop_radius_equals_the_dense_eigenvalues_and_flags_an_unstable_filter():
+    from e2e.stability import operator_spectral_radius, spectral_radius
+
+    cfg = config_from_dict(tiny_dict(wfs={"photon_noise": False, "read_noise_e": 0.0},
+                                     predictor={"kind": "eof", "num_modes": 30, "order": 2, "lag": 2.0, "gain": 0.3, "mixing": 0.5,
+                                                "training_frames": 300}))
+    system = build_system(cfg)
+    m = system.dm.num_actuators
+    for scale, stable in ((0.9, True), (1.5, False)):  # persistence x scale (radius 0.96, 1.15)
+        filters = np.hstack([scale * np.eye(m), np.zeros((m, m))])
+        _, op = _predictive_loop(cfg, system, filters)
+        dense = np.column_stack([op.matvec(e) for e in np.eye(op.shape[0])])
+        radius = operator_spectral_radius(op)
+        assert radius == pytest.approx(spectral_radius(dense), rel=1e-6)
+        assert (radius < 1.0) == stable, (scale, radius)
