@@ -3,8 +3,10 @@ and the gain (target: at most 60 s on the 2-core development machine).
 
 Prints one JSON object: ``pair_seconds`` (the pipeline: rotation matching, crop to 10 lambda/D
 plus the 2-FWHM margin VIP needs, median ADI, contrast curves, gain), the crop, the gain at
-3 lambda/D, and, unless ``--skip-naive``, ``naive_pair_seconds``: the same two VIP contrast
-curves on the uncropped 256 x 256 frames, as a reference.
+3 lambda/D, and, unless ``--skip-naive``, ``naive_pair_seconds``: the two VIP contrast curves on
+the uncropped 256 x 256 frames. That is not a speed-up reference: it computes a different,
+longer curve (out to the frame's edge, beyond the DM control radius); it shows what the crop to
+the region that matters saves.
 
 Usage: python bench/pipelines.py [--skip-naive] [--nproc N]
 """

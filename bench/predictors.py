@@ -1,5 +1,10 @@
 """Benchmark of the predictor core on the Keck II layout; prints ONE JSON object.
 
+References, each warmed up and repeated as ours: EOF (Eq. 4) by the explicit D D^T product
+(``direct``) and by one GEMM per lag with the same block assembly (``gemm_per_lag``, the natural
+naive implementation); RLMMSE (Eqs. 5-7) by a Python loop over the actuators (``naive``) and by
+the literal equations batched with einsum (``batched_einsum``).
+
     python bench/predictors.py [--frames 60000] [--repeats 3] [--seed 1]
 
 Data: two frozen-flow layers (periodic random phase screens with a -11/3 power spectrum,
@@ -98,6 +103,25 @@ def per_call_ms(fn, calls: int) -> tuple[float, float, float]:
     return float(np.median(times) * 1e3), float(times.mean() * 1e3), float(np.percentile(times, 90) * 1e3)
 
 
+class BatchedRLMMSE:
+    """Reference: Eqs. 5-7 literally for all actuators at once, batched with einsum (what a careful
+    user would write), same regressors."""
+
+    def __init__(self, fast: RLMMSEPredictor):
+        m, p = fast.n_actuators, fast.n_regressors
+        self.lam = fast.forgetting
+        self.inv = np.tile(np.eye(p) / fast.delta, (m, 1, 1))
+        self.cross = np.zeros((m, p))
+        self.filters = np.zeros((m, p))
+
+    def update(self, h: np.ndarray, y: np.ndarray) -> None:
+        k = np.einsum("mij,mj->mi", self.inv, h)
+        self.inv = (self.inv - np.einsum("mi,mj->mij", k, k) / (self.lam + np.einsum("mi,mi->m", h, k))[:, None, None]
+                    ) / self.lam  # Eq. 6
+        self.cross = self.lam * self.cross + y[:, None] * h  # Eq. 7
+        self.filters = np.einsum("mij,mj->mi", self.inv, self.cross)  # Eq. 5
+
+
 class NaiveRLMMSE:
     """Reference: Eqs. 5-7 literally, one actuator at a time (Python loop), same regressors."""
 
@@ -118,13 +142,26 @@ class NaiveRLMMSE:
             self.filters[i] = c @ self.cross[i]  # Eq. 5
 
 
+def gemm_per_lag_filter(w, order, lag, alpha):
+    """The natural naive baseline of Eq. 4: one GEMM per lag for the lagged covariances, the same
+    block assembly and Cholesky solve as the fast path (which replaces the GEMMs by a block DFT)."""
+    original = eof.lagged_covariances
+    eof.lagged_covariances = lambda series, n_lags, fft_length=None: eof._lagged_covariances_direct(series, n_lags)
+    try:
+        return eof.EOFPredictor(order, alpha, lag).fit(w).filters
+    finally:
+        eof.lagged_covariances = original
+
+
 def bench_eof(w, repeats):
     alpha = 1e-3 * float((w ** 2).sum(1).mean())  # ridge ~ one frame of regressor power
     # Warm-up, untimed: BLAS threads, and the first touch of fresh guest memory in this VM (about
     # 1 s per 400 MB the very first time), as in a long-running simulation that retrains.
     eof.EOFPredictor(20, alpha, 1.0).fit(w)
     fast_s, fast = timed(lambda: eof.EOFPredictor(10, alpha, 1.0).fit(w), repeats, "eof_train")
-    direct_s, direct = timed(lambda: eof.direct_filter(w, 10, 1.0, alpha), 1)
+    eof.direct_filter(w, 10, 1.0, alpha)  # warm-up: the first touch of its 1.7 GB D matrix
+    direct_s, direct = timed(lambda: eof.direct_filter(w, 10, 1.0, alpha), repeats, "eof_train_direct")
+    gemm_s, gemm = timed(lambda: gemm_per_lag_filter(w, 10, 1.0, alpha), repeats, "eof_train_gemm_per_lag")
     order20_s, _ = timed(lambda: eof.EOFPredictor(20, alpha, 1.0).fit(w), repeats, "eof_train_order20")
     single = {}
     if threadpool_limits is not None:  # the machine is shared: one BLAS thread is the stable figure
@@ -146,6 +183,9 @@ def bench_eof(w, repeats):
         "eof_train_order20_s": order20_s,
         "eof_fast_vs_direct_max_rel_err": float(np.abs(fast.filters - direct).max() / np.abs(direct).max()),
         "eof_direct_over_fast": direct_s / fast_s,
+        "eof_train_gemm_per_lag_s": gemm_s,
+        "eof_gemm_per_lag_over_fast": gemm_s / fast_s,
+        "eof_fast_vs_gemm_per_lag_max_rel_err": float(np.abs(fast.filters - gemm).max() / np.abs(gemm).max()),
         "predict_apply_ms": apply_ms,
         "predict_apply_ms_p90": apply_p90,
         "predict_apply_blas_gemv_ms": blas_ms,
@@ -172,12 +212,22 @@ def bench_rlmmse(w, ij, n_updates=500, n_naive=20):
     pairs = [(reg.local_histories(w[t - 5:t][::-1], check.neighbours), w[t]) for t in range(5, 5 + n_naive)]
     naive_ms, _, _ = per_call_ms(lambda i: naive.update(*pairs[i]), len(pairs))
     err = np.abs(naive.filters - check.filters).max() / np.abs(naive.filters).max()
+    batched = BatchedRLMMSE(RLMMSEPredictor(5, 3, 1.0, ij, forgetting=0.999, delta=1e-3))
+    batched.update(*pairs[0])  # warm-up
+    batched_ms, _, _ = per_call_ms(lambda i: batched.update(*pairs[i % len(pairs)]), 200)
+    replay = BatchedRLMMSE(RLMMSEPredictor(5, 3, 1.0, ij, forgetting=0.999, delta=1e-3))
+    for pair in pairs:
+        replay.update(*pair)
+    err_batched = np.abs(replay.filters - check.filters).max() / np.abs(replay.filters).max()
     return {
         "rlmmse_update_ms": median_ms,
         "rlmmse_update_ms_mean": mean_ms,
         "rlmmse_update_ms_p90": p90_ms,
         "rlmmse_update_ms_naive": naive_ms,
         "rlmmse_naive_over_vectorised": naive_ms / median_ms,
+        "rlmmse_update_ms_batched_einsum": batched_ms,
+        "rlmmse_batched_einsum_over_vectorised": batched_ms / median_ms,
+        "rlmmse_vs_batched_einsum_max_rel_err": float(err_batched),
         "rlmmse_vs_naive_max_rel_err": float(err),
         "rlmmse_predict_ms": predict_ms,
         "rlmmse_regressors_per_actuator": fast.n_regressors,

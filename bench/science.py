@@ -1,6 +1,7 @@
 """Benchmark of the science path: one coronagraphic snapshot, ours against the straightforward
-HCIPy pipeline (default-q ``VortexCoronagraph`` with the same Lyot stop, ``FraunhoferPropagator``
-onto the same detector pixels), measured in the same run. Prints ONE JSON object.
+HCIPy pipeline (``VortexCoronagraph`` with the same Lyot stop, ``FraunhoferPropagator`` onto the
+same detector pixels) at its default q = 1024 and at q = 32 (enough for charge 2: the fair
+reference), measured in the same run. Prints ONE JSON object.
 
     python bench/science.py [--repeats N]
 
@@ -91,11 +92,12 @@ def run(args) -> dict:
     cam = ScienceCamera.from_config(ScienceConfig(), target, grid, aperture, np.random.default_rng(1))
     build_s = time.perf_counter() - t0
     ref = HcipyReference(cam)
+    ref32 = HcipyReference(cam, q=32)  # charge 2: q = 32 agrees with q = 1024 to 1e-4 (HCIPy's docstring; tested)
     opd = residual(grid, rng)
 
-    (ours_ms, ours_min), (hcipy_ms, hcipy_min) = interleaved_ms(
-        [lambda: cam.snapshot(opd), lambda: ref.snapshot(opd)], args.repeats)
-    a, b = cam.snapshot(opd), ref.snapshot(opd)
+    (ours_ms, ours_min), (hcipy_ms, hcipy_min), (hcipy32_ms, hcipy32_min) = interleaved_ms(
+        [lambda: cam.snapshot(opd), lambda: ref.snapshot(opd), lambda: ref32.snapshot(opd)], args.repeats)
+    a, b, c = cam.snapshot(opd), ref.snapshot(opd), ref32.snapshot(opd)
 
     with_companion = ScienceCamera.from_config(
         ScienceConfig(), TargetConfig(companions=[CompanionConfig(separation_lod=4.0, contrast=1e-3)]),
@@ -114,6 +116,9 @@ def run(args) -> dict:
         "snapshot_ms": round(ours_ms, 3),
         "hcipy_snapshot_ms": round(hcipy_ms, 3),
         "speedup": round(hcipy_ms / ours_ms, 2),
+        "hcipy_q32_snapshot_ms": round(hcipy32_ms, 3),
+        "speedup_over_hcipy_q32": round(hcipy32_ms / ours_ms, 2),
+        "hcipy_q32_vs_q1024_max_abs_diff_over_max": float(np.abs(c - b).max() / b.max()),
         "snapshot_ms_min": round(ours_min, 3),
         "hcipy_snapshot_ms_min": round(hcipy_min, 3),
         "max_abs_diff_over_max": float(np.abs(a - b).max() / b.max()),
