@@ -58,17 +58,26 @@ class Half:
     noncoro: list = field(default_factory=list)
 
 
-def reference_opd(cfg: Config, system: AOSystem, camera: ScienceCamera) -> np.ndarray:
-    """WFS-path OPD that S_ref encodes: minus the NCPA's projection on the controlled modes."""
+def reference_opd(cfg: Config, system: AOSystem, camera: ScienceCamera, rcond: float = 1e-3) -> np.ndarray:
+    """WFS-path OPD that S_ref encodes (m, full pupil grid): minus the NCPA's projection on the
+    modes the integrator controls (the first ``num_modes``, those of nonzero modal gain), a
+    weighted least-squares fit of the NCPA by their DM shapes over the pupil (singular values
+    below ``rcond`` x the largest dropped). A projection: its RMS never exceeds the NCPA's.
+
+    (The modal coefficients cannot be taken through pinv(M2C): 350 modes on 349 actuators make
+    M2C singular, condition number 1e17, and its truncated pseudo-inverse amplified a 50 nm NCPA
+    into a 100 um reference.)"""
     if not cfg.science.ncpa_calibrated or not np.any(camera.ncpa_opd):
         return np.zeros(system.n * system.n)
     if camera.grid.shape[0] != system.n:
         raise ConfigError("science.ncpa_calibrated needs science.pupil_pixels equal to telescope.pupil_pixels.")
-    volts = system.dm.fit_volts(camera.ncpa_opd.ravel())
     n_modes = cfg.controller.num_modes
-    m2c = system.calibration.m2c
-    controlled = m2c[:, :n_modes] @ (np.linalg.pinv(m2c)[:n_modes] @ volts)
-    return -system.dm.opd_m(controlled).astype(float)
+    controlled = np.flatnonzero(system.calibration.modal_gains(cfg.controller)[:n_modes] > 0)
+    shapes = system.dm.opd_m(system.calibration.m2c[:, controlled]).astype(float)  # (n_pix, modes), m per nm
+    sup, w = system.support, np.sqrt(system.weights)
+    ncpa = np.asarray(camera.ncpa_opd, dtype=float).ravel()
+    coeffs = np.linalg.lstsq(shapes[sup] * w[:, None], ncpa[sup] * w, rcond=rcond)[0]
+    return -(shapes @ coeffs)
 
 
 def starphot(psf_dn: np.ndarray, fwhm_px: float) -> float:

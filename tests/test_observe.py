@@ -142,3 +142,27 @@ def test_internal_source_gives_raw_noise_curves(tmp_path):
     csv = (tmp_path / "report" / "contrast.csv").read_text().splitlines()
     assert len(csv) > 3
     assert report["rotation_deg"] == [0.0, 0.0]
+
+
+@pytest.mark.parametrize("ho_gain", [0.4, 0.0])
+def test_the_reference_slopes_encode_the_controlled_part_of_the_ncpa(ho_gain):
+    """The WFS-path reference is minus the NCPA's projection on the controlled modes of the
+    reference system: no larger than the NCPA (measured 98 um for 50 nm with the old pinv(M2C)
+    projection), and it leaves less NCPA in the science path than there was (measured: of 49.5 nm,
+    30.6 nm stay with the 300 modes of HO gain 0.4, 37.7 nm with the 64 LO modes of HO gain 0;
+    the power-law NCPA has power beyond the DM's reach)."""
+    from e2e.observe import reference_opd
+    from e2e.rng import rng_for
+    from e2e.science import ScienceCamera
+    from e2e.system import build_system
+
+    cfg = config_from_dict({"controller": {"ho_gain": ho_gain}})
+    system = build_system(cfg)
+    camera = ScienceCamera.from_config(cfg.science, cfg.target, system.grid, system.aperture, rng_for(cfg.seed, "science"))
+    ref = reference_opd(cfg, system, camera)
+    sup, w = system.support, system.weights
+    rms = lambda opd: np.sqrt(w @ (opd[sup] - w @ opd[sup]) ** 2)
+    ncpa = np.asarray(camera.ncpa_opd).ravel()
+    assert rms(ncpa) == pytest.approx(cfg.science.ncpa_rms_nm * 1e-9, rel=0.3)
+    assert rms(ref) <= rms(ncpa)
+    assert rms(ncpa + ref) < (0.7 if ho_gain > 0 else 0.85) * rms(ncpa)
