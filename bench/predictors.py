@@ -26,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from e2e.actuators import controlled_actuators  # noqa: E402
 from e2e.control import eof, regressors as reg  # noqa: E402
 
 try:
@@ -34,18 +35,7 @@ except ImportError:  # optional: only for the single-thread figures
     threadpool_limits = None
 from e2e.control.rlmmse import RLMMSEPredictor  # noqa: E402
 
-N_ACROSS = 21
-N_KECK = 349
-
-
-def keck_actuators() -> tuple[np.ndarray, float]:
-    """Grid points of the 21 x 21 DM within radius r of the centre, r = 10.5 pitches if that gives 349."""
-    ij = np.argwhere(np.ones((N_ACROSS, N_ACROSS), bool))
-    r2 = ((ij - (N_ACROSS - 1) / 2) ** 2).sum(1)
-    radius = 10.5
-    if (r2 <= radius ** 2).sum() != N_KECK:  # otherwise the smallest radius enclosing exactly 349
-        radius = float(np.sqrt(next(v for v in np.unique(r2) if (r2 <= v).sum() == N_KECK)))
-    return ij[r2 <= radius ** 2], radius
+N_ACROSS = 21  # the Keck layout: 349 actuators (e2e.actuators)
 
 
 def phase_screen(rng, size: int = 512) -> np.ndarray:
@@ -242,7 +232,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     load_start = os.getloadavg()[0]
-    ij, radius = keck_actuators()
+    ij, radius = controlled_actuators(N_ACROSS), N_ACROSS / 2
     w = frozen_flow(ij, args.frames, rng)
     result = {
         "n_actuators": len(ij),

@@ -45,7 +45,7 @@ import scipy.special
 from numba.typed import List
 
 from ._kernels import add_layers, frozen_geometry
-from .config.system import KAON303_DIRECTIONS_DEG, AtmosphereConfig  # noqa: F401 (the default directions)
+from .config.system import AtmosphereConfig
 
 R0_WAVELENGTH_M = 500e-9
 

@@ -83,10 +83,3 @@ class DeformableMirror:
         if saturated:
             volts = np.clip(volts, -self.max_volts, self.max_volts)
         return volts, saturated
-
-    def actuator_map(self, volts: np.ndarray, fill: float = 0.0) -> np.ndarray:
-        """Commands on the square actuator grid (n, n), ``fill`` outside the controlled set."""
-        n = self.cfg.actuators_across
-        out = np.full((n, n), fill, dtype=float)
-        out[self.actuator_ij[:, 0], self.actuator_ij[:, 1]] = volts
-        return out

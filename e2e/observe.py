@@ -26,6 +26,8 @@ from typing import Callable
 import numpy as np
 from astropy.io import fits
 
+from pipelines.contrast import starphot
+
 from . import __version__, sky
 from .config import Config, ConfigError
 from .control.predictive import make_controller
@@ -78,15 +80,6 @@ def reference_opd(cfg: Config, system: AOSystem, camera: ScienceCamera, rcond: f
     ncpa = np.asarray(camera.ncpa_opd, dtype=float).ravel()
     coeffs = np.linalg.lstsq(shapes[sup] * w[:, None], ncpa[sup] * w, rcond=rcond)[0]
     return -(shapes @ coeffs)
-
-
-def starphot(psf_dn: np.ndarray, fwhm_px: float) -> float:
-    """Flux of the off-axis PSF in a 1-FWHM-diameter aperture on its centre (VIP's convention)."""
-    from photutils.aperture import CircularAperture, aperture_photometry
-
-    c = (psf_dn.shape[1] - 1) / 2, (psf_dn.shape[0] - 1) / 2
-    table = aperture_photometry(psf_dn, CircularAperture(c, r=fwhm_px / 2))
-    return float(table["aperture_sum"][0])
 
 
 class Observation:

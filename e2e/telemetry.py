@@ -63,10 +63,6 @@ class Telemetry:
         out.filled = min(n, self.filled)
         return out
 
-    def select(self, mask: np.ndarray) -> dict[str, np.ndarray]:
-        """Scalar streams restricted to the frames of ``mask``."""
-        return {k: v[: self.filled][mask[: self.filled]] for k, v in self.scalars.items()}
-
     def to_hdul(self) -> fits.HDUList:
         n = self.filled
         primary = fits.PrimaryHDU()

@@ -292,14 +292,19 @@ def companion_xy(frame_size: int, sep_px: float, theta_deg: float) -> tuple[floa
     return c + sep_px * np.cos(t), c + sep_px * np.sin(t)
 
 
+def starphot(psf: np.ndarray, fwhm_px: float) -> float:
+    """The star's flux in a FWHM-diameter aperture centred on VIP's centre pixel of the off-axis
+    ``psf`` (VIP's ``starphot`` convention, ``vip.metrics.aperture_flux``), in the PSF's units.
+    The one definition of ``starphot`` for the simulator and the pipelines."""
+    import vip_hci as vip
+
+    c = np.asarray(psf).shape[-1] // 2
+    return float(vip.metrics.aperture_flux(np.asarray(psf, dtype=float), [c], [c], fwhm_px)[0])
+
+
 def snr_at(frame: np.ndarray, xy: tuple[float, float], fwhm_px: float) -> float:
     """S/N of a FWHM aperture at ``xy`` against the other apertures of its ring (Mawet 2014)."""
     import vip_hci as vip
 
     return float(vip.metrics.snr(np.asarray(frame, dtype=float), (float(xy[0]), float(xy[1])),
                                  fwhm_px))
-
-
-def expected_snr(contrast: float, starphot: float, throughput: float, noise: float) -> float:
-    """S/N that a companion of ``contrast`` implies: contrast x starphot x throughput / noise."""
-    return contrast * starphot * throughput / noise

@@ -54,7 +54,9 @@ def write_fits(path: str | os.PathLike, data: np.ndarray,
 
 
 def write_json(path: str | os.PathLike, obj: object) -> Path:
-    """Write ``obj`` as indented JSON (NaN written as null), atomically."""
+    """Write ``obj`` as indented JSON, atomically: valid JSON always (NaN and infinities written as
+    null, numpy scalars and arrays as numbers and lists, paths as strings). The one JSON writer
+    of the project (``e2e.io.atomic_write_json`` is this function)."""
     text = json.dumps(_json_clean(obj), indent=2, sort_keys=False) + "\n"
     with atomic_path(path) as tmp:
         tmp.write_text(text)
@@ -97,6 +99,8 @@ def _json_clean(obj: object) -> object:
         return int(obj)
     if isinstance(obj, np.bool_):
         return bool(obj)
+    if isinstance(obj, os.PathLike):
+        return str(obj)
     return obj
 
 

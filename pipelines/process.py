@@ -175,10 +175,6 @@ def single_columns(curve: contrast.ContrastCurve) -> dict[str, np.ndarray]:
     return curve.columns()
 
 
-PAIR_COLUMNS = ("sep_px", "sep_lod", "sep_arcsec", "noise_integrator", "noise_predictor",
-                "contrast_integrator", "contrast_predictor", "gain")
-
-
 def pair_columns(pair: PairResult) -> dict[str, np.ndarray]:
     """Columns of ``contrast.csv`` for a pair (student-t contrasts; ``sep_lod`` only if known),
     followed by the throughputs and the Gaussian contrasts."""

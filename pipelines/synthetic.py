@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from astropy.io import fits
 
-from . import io
+from . import contrast, io
 
 #: FWHM of an Airy pattern in lambda/D
 AIRY_FWHM_LOD = 1.029
@@ -62,14 +62,6 @@ def coronagraphic_frame(pupil: np.ndarray, phase: np.ndarray) -> np.ndarray:
     return np.abs(_focal_field(field)) ** 2 / norm
 
 
-def aperture_sum(frame: np.ndarray, fwhm_px: float) -> float:
-    """Flux in a FWHM-diameter aperture centred on VIP's centre pixel (VIP's ``starphot``)."""
-    import vip_hci as vip
-
-    c = frame.shape[-1] // 2
-    return float(vip.metrics.aperture_flux(np.asarray(frame, dtype=float), [c], [c], fwhm_px)[0])
-
-
 def coronagraphic_cube(n_frames: int, size: int, lod_px: float, *, static_rms_rad: float = 0.05,
                        quasi_rms_rad: float = 0.05, correlation: float = 0.9,
                        starphot: float = 1e6, read_noise: float = 1.0, seed: int = 0
@@ -82,7 +74,7 @@ def coronagraphic_cube(n_frames: int, size: int, lod_px: float, *, static_rms_ra
     """
     rng = np.random.default_rng(seed)
     pupil = circular_pupil(size, size / lod_px)
-    scale = starphot / aperture_sum(perfect_psf(size, lod_px), AIRY_FWHM_LOD * lod_px)
+    scale = starphot / contrast.starphot(perfect_psf(size, lod_px), AIRY_FWHM_LOD * lod_px)
     static = phase_screen(size, pupil, static_rms_rad, rng)
     quasi = phase_screen(size, pupil, quasi_rms_rad, rng)
     cube = np.empty((n_frames, size, size), dtype=np.float32)
@@ -231,7 +223,7 @@ def write_dataset(root: str | Path, *, n_frames: int = 12, size: int = 64, lod_p
                 size, pupil, 2 * quasi + 0.1, rng)))) ** 2 for _ in range(noncoro_frames)]
             io.write_fits(root / name / "noncoro.fits", centred_crop(np.array(frames), half_psf))
     perfect = perfect_psf(size, lod_px)
-    scale = starphot / aperture_sum(perfect, fwhm)
+    scale = starphot / contrast.starphot(perfect, fwhm)
     io.write_fits(root / "psf.fits", centred_crop(scale * perfect, half_psf))
     io.write_fits(root / "psf_perfect.fits", centred_crop(perfect, half_psf))
     sep = np.linspace(0.0, size / 2.0, 33)

@@ -2,10 +2,11 @@
 import numpy as np
 import pytest
 
-from e2e.atmosphere import (FADE_FRACTION, KAON303, KAON303_DIRECTIONS_DEG, Atmosphere, FrozenLayer, LayerSpec,
-                            SeeingSeries, coherence_time_s, cubic_weights, layer_specs, make_phase_screen,
-                            von_karman_psd, von_karman_structure_function)
+from e2e.atmosphere import (FADE_FRACTION, KAON303, Atmosphere, FrozenLayer, LayerSpec, SeeingSeries,
+                            coherence_time_s, cubic_weights, layer_specs, make_phase_screen, von_karman_psd,
+                            von_karman_structure_function)
 from e2e.config import AtmosphereConfig
+from e2e.config.system import KAON303_DIRECTIONS_DEG
 
 
 def structure_function(screens: list[np.ndarray], lags_px: list[int]) -> np.ndarray:

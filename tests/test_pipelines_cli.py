@@ -9,7 +9,7 @@ import pytest
 from astropy.io import fits
 
 from e2e.cli import main
-from pipelines import io, synthetic
+from pipelines import contrast, io, synthetic
 
 REPO = Path(__file__).resolve().parents[1]
 LOD = 4.0
@@ -23,7 +23,7 @@ def files(tmp_path_factory):
     cube, starphot = synthetic.coronagraphic_cube(12, 48, LOD, seed=5)
     angles = synthetic.parallactic_angles(12, 60.0)
     psf = synthetic.centred_crop(synthetic.perfect_psf(48, LOD), 10)
-    psf *= starphot / synthetic.aperture_sum(psf, FWHM)
+    psf *= starphot / contrast.starphot(psf, FWHM)
     paths = {"cube": io.write_fits(d / "cube.fits", cube),
              "angles": io.write_fits(d / "angles.fits", angles),
              "psf": io.write_fits(d / "psf.fits", psf),

@@ -77,3 +77,17 @@ def test_pipelines_never_import_the_simulator():
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_one_json_writer_writes_valid_json_with_nan_and_numpy(tmp_path):
+    """e2e's summaries and the pipelines' tables go through one writer: NaN and infinity become
+    null (strict JSON), numpy scalars and arrays plain numbers and lists."""
+    import json
+
+    from e2e.io import atomic_write_json
+
+    path = tmp_path / "s.json"
+    atomic_write_json(path, {"a": float("nan"), "b": np.float32(1.5), "c": np.arange(3), "d": np.inf,
+                             "e": {"f": np.int64(2), "g": tmp_path}})
+    data = json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert data == {"a": None, "b": 1.5, "c": [0, 1, 2], "d": None, "e": {"f": 2, "g": str(tmp_path)}}

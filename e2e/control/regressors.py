@@ -39,26 +39,28 @@ def check_order(order) -> int:
     return int(order)
 
 
+def check_number(value, name: str, low: float, high: float = math.inf, low_open: bool = False) -> float:
+    """``value`` as a finite float in [low, high] ((low, high] if ``low_open``); else a ValueError
+    of one sentence naming ``name``."""
+    bound = f"in {'(' if low_open else '['}{low:g}, {high:g}]" if math.isfinite(high) \
+        else f"{'>' if low_open else '>='} {low:g}"
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"The {name} must be a number {bound}, got {value!r}.") from None
+    if not math.isfinite(number) or number < low or (low_open and number == low) or number > high:
+        raise ValueError(f"The {name} must be a finite number {bound}, got {value!r}.")
+    return number
+
+
 def check_lag(lag) -> float:
     """Prediction horizon in frames: a finite float >= 0 (Keck uses 1 or 2, the true delay is 1.7)."""
-    try:
-        value = float(lag)
-    except (TypeError, ValueError):
-        raise ValueError(f"The prediction lag must be a number of frames >= 0, got {lag!r}.") from None
-    if not math.isfinite(value) or value < 0:
-        raise ValueError(f"The prediction lag must be a finite number of frames >= 0, got {lag!r}.")
-    return value
+    return check_number(lag, "prediction lag (frames)", 0.0)
 
 
 def check_alpha(alpha) -> float:
     """Regulariser ``alpha`` of Eq. 4 (V^2): a finite float >= 0."""
-    try:
-        value = float(alpha)
-    except (TypeError, ValueError):
-        raise ValueError(f"The regulariser alpha must be a number >= 0, got {alpha!r}.") from None
-    if not math.isfinite(value) or value < 0:
-        raise ValueError(f"The regulariser alpha must be a finite number >= 0, got {alpha!r}.")
-    return value
+    return check_number(alpha, "regulariser alpha", 0.0)
 
 
 def check_spatial_order(spatial_order, allow_all: bool) -> int:

@@ -39,8 +39,6 @@ With forgetting, the diagonal entries of padded regressors (which would grow as
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from . import regressors as reg
@@ -51,24 +49,12 @@ _SYMMETRISE_EVERY = 32  # folds of a group between explicit symmetrisations of i
 
 def check_forgetting(forgetting) -> float:
     """Forgetting factor ``lambda``: a float in (0, 1] (1: no forgetting)."""
-    try:
-        value = float(forgetting)
-    except (TypeError, ValueError):
-        raise ValueError(f"The forgetting factor must be a number in (0, 1], got {forgetting!r}.") from None
-    if not (0 < value <= 1):
-        raise ValueError(f"The forgetting factor must be in (0, 1], got {forgetting!r}.")
-    return value
+    return reg.check_number(forgetting, "forgetting factor", 0.0, 1.0, low_open=True)
 
 
 def check_delta(delta) -> float:
     """Initialisation ``delta`` of ``C_hh^+(0) = I / delta`` (V^2): a finite float > 0."""
-    try:
-        value = float(delta)
-    except (TypeError, ValueError):
-        raise ValueError(f"The initialisation delta must be a number > 0, got {delta!r}.") from None
-    if not math.isfinite(value) or value <= 0:
-        raise ValueError(f"The initialisation delta must be a finite number > 0, got {delta!r}.")
-    return value
+    return reg.check_number(delta, "initialisation delta", 0.0, low_open=True)
 
 
 class RLMMSEPredictor:
