@@ -159,16 +159,24 @@ def time_our_stages(cfg, system, n: int) -> dict:
     return out
 
 
-def bench_steps(cfg, args) -> dict:
-    """Ours against HCIPy on ``cfg`` (one number of modulation steps)."""
-    system = build_system(cfg)
+def time_ours_all(cfg, system, args) -> dict:
+    """Our loop and its stages, single-threaded BLAS (what the loop runs with)."""
     with single_threaded_blas():
-        ours = time_ours(cfg, system, args.frames)
-        ours_stages = time_our_stages(cfg, system, 100)
-    hcipy_default_threads = time_hcipy(cfg, system, args.hcipy_frames)
+        return {"frame": time_ours(cfg, system, args.frames), "stages": time_our_stages(cfg, system, 100)}
+
+
+def time_hcipy_all(cfg, system, args) -> dict:
+    """HCIPy's loop at its best of default and single-threaded BLAS."""
+    default_threads = time_hcipy(cfg, system, args.hcipy_frames)
     with single_threaded_blas():
-        hcipy_one_thread = time_hcipy(cfg, system, max(args.hcipy_frames // 2, 20))
-    hcipy_best = min((hcipy_default_threads, hcipy_one_thread), key=lambda h: h["total_median_ms"])
+        one_thread = time_hcipy(cfg, system, max(args.hcipy_frames // 2, 20))
+    best = min((default_threads, one_thread), key=lambda h: h["total_median_ms"])
+    return {"default": default_threads, "one": one_thread, "best": best}
+
+
+def summarise(cfg, system, ours_all: dict, hcipy_all: dict) -> dict:
+    """The figures for one number of modulation steps."""
+    ours, ours_stages, hcipy_best = ours_all["frame"], ours_all["stages"], hcipy_all["best"]
     return {
         "ours_fps": 1e3 / ours["median_ms"],
         "hcipy_fps": 1e3 / hcipy_best["total_median_ms"],
@@ -178,8 +186,8 @@ def bench_steps(cfg, args) -> dict:
         "ours_frame_ms_p90": ours["p90_ms"],
         "ours_strehl_h_last_frame": ours["strehl_h"],
         "ours_stages_ms": ours_stages,
-        "hcipy_frame_ms_median_default_blas_threads": hcipy_default_threads["total_median_ms"],
-        "hcipy_frame_ms_median_one_blas_thread": hcipy_one_thread["total_median_ms"],
+        "hcipy_frame_ms_median_default_blas_threads": hcipy_all["default"]["total_median_ms"],
+        "hcipy_frame_ms_median_one_blas_thread": hcipy_all["one"]["total_median_ms"],
         "hcipy_stages_ms": {k: v for k, v in hcipy_best.items() if k != "total_median_ms"},
         "our_fft_size": system.wfs.optics.n_fft,
         "rcond": cfg.calibration.rcond,
@@ -195,13 +203,19 @@ def main() -> None:
     args = parser.parse_args()
     os.environ.setdefault("PWFC_CACHE", str(ROOT / ".cache"))
     base = load_config(args.config)
-    result = {}
+    setups = {}
     for steps in (int(s) for s in args.steps.split(",")):
         # 12 points: the reconstructor truncation that is best for them (calibration.rcond)
         rcond = base.calibration.rcond if steps >= 32 else 0.1
         cfg = base.model_copy(update={"wfs": base.wfs.model_copy(update={"modulation_steps": steps}),
                                       "calibration": base.calibration.model_copy(update={"rcond": rcond})})
-        result[f"steps_{steps}"] = bench_steps(cfg, args)
+        setups[steps] = (cfg, build_system(cfg))
+    # all of ours first, then all of HCIPy's: multi-threaded BLAS keeps its threads spinning for
+    # a while after a call, which would slow whatever is timed next
+    ours = {steps: time_ours_all(cfg, system, args) for steps, (cfg, system) in setups.items()}
+    theirs = {steps: time_hcipy_all(cfg, system, args) for steps, (cfg, system) in setups.items()}
+    result = {f"steps_{steps}": summarise(cfg, system, ours[steps], theirs[steps])
+              for steps, (cfg, system) in setups.items()}
     result.update(frames_timed={"ours": args.frames, "hcipy": args.hcipy_frames},
                   pupil_pixels=base.telescope.pupil_pixels, cpu_count=os.cpu_count(),
                   load_average_1min=os.getloadavg()[0])

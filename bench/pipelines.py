@@ -23,7 +23,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import numpy as np  # noqa: E402
 
-from pipelines import process, synthetic  # noqa: E402
+from pipelines import contrast, process, synthetic  # noqa: E402
 
 N_FRAMES, SIZE = 30, 256
 LOD_PX = 3.776e-6 / 10.95 * 206264.806 / 0.009971  # NIRC2 L' narrow camera: 7.13 px
@@ -40,7 +40,7 @@ def make_pair(seed: int = 0):
     ang_int = synthetic.parallactic_angles(N_FRAMES, ROTATION_DEG, -ROTATION_DEG)
     ang_pred = synthetic.parallactic_angles(N_FRAMES, ROTATION_DEG, 0.0)
     psf = synthetic.centred_crop(synthetic.perfect_psf(SIZE, LOD_PX), int(np.ceil(3 * LOD_PX)))
-    psf *= starphot / synthetic.aperture_sum(psf, FWHM_PX)
+    psf *= starphot / contrast.starphot(psf, FWHM_PX)
     return cube_int, ang_int, cube_pred, ang_pred, psf, starphot
 
 

@@ -53,9 +53,13 @@ def _add_contrast(subparsers) -> None:
     p.add_argument("--diameter", type=float, help="telescope diameter [m] (gives lambda/D)")
     p.add_argument("--out", default=".", help="output directory (default: .)")
     p.add_argument("--sigma", type=float, default=5.0, help="threshold in Gaussian sigma [5]")
-    p.add_argument("--nbranch", type=int, default=1, help="fake-companion branches [1]")
+    p.add_argument("--nbranch", type=int, default=4, help="fake-companion branches (azimuths) [4]")
     p.add_argument("--fc-snr", type=float, default=10.0,
-                   help="fake companion flux in units of the noise [10]")
+                   help="fake companion flux of the first pass, in units of the noise [10]")
+    p.add_argument("--fc-iterations", type=int, default=2,
+                   help="throughput passes; each after the first injects the limit flux [2]")
+    p.add_argument("--noise-step", type=float, default=1.0,
+                   help="noise sampled every this many px (VIP's resolution) [1]")
     p.add_argument("--outer-lod", type=float, default=10.0,
                    help="crop so the curve reaches this separation [lambda/D] (10: DM control "
                         "radius); used when lambda/D is known")
@@ -71,7 +75,7 @@ def _add_report(subparsers) -> None:
                     "seeing vs CL_filt and Strehl of a dataset laid out as in docs/FORMATS.md.")
     p.add_argument("dir", help="dataset directory (integrator/, predictor/, psf.fits, ...)")
     p.add_argument("--out", help="output directory (default: DIR/report)")
-    p.add_argument("--nbranch", type=int, default=1, help="fake-companion branches [1]")
+    p.add_argument("--nbranch", type=int, default=4, help="fake-companion branches (azimuths) [4]")
     p.add_argument("--nproc", type=int, default=1, help="processes for VIP [1]")
     p.set_defaults(func=run_report)
 
@@ -108,7 +112,8 @@ def _settings(args, psf) -> process.ContrastSettings:
     fwhm = args.fwhm if args.fwhm is not None else contrast.measure_fwhm(psf)
     return process.ContrastSettings(
         fwhm_px=fwhm, pxscale_arcsec=args.pxscale, starphot=args.starphot, sigma=args.sigma,
-        nbranch=args.nbranch, fc_snr=args.fc_snr, lod_px=_lod_px(args),
+        nbranch=args.nbranch, fc_snr=args.fc_snr, fc_iterations=args.fc_iterations,
+        noise_step_px=args.noise_step, lod_px=_lod_px(args),
         outer_lod=args.outer_lod, crop_radius_px=args.crop, nproc=args.nproc)
 
 
@@ -149,12 +154,31 @@ def run_contrast(args) -> int:
     figures.contrast_curves({"integrator": (sep, pair.integrator.contrast_student),
                              "predictor": (sep, pair.predictor.contrast_student)},
                             out / "contrast", xlabel=xlabel, arcsec_per_unit=per_unit)
-    figures.contrast_gain(sep, {r"$C_{int}/C_{pred}$": pair.gain}, out / "contrast_gain",
+    label = r"$C_{int}/C_{pred}$"
+    figures.contrast_gain(sep, {label: pair.gain}, out / "contrast_gain",
                           xlabel=xlabel, mark_at=3.0 if settings.lod_px else None,
-                          arcsec_per_unit=per_unit)
-    print(f"pwfc contrast: wrote {out / 'contrast.csv'} (gain at 3 lambda/D: "
-          f"{pair.gain_3lod:.3g}), final frames, contrast.png, contrast_gain.png")
+                          arcsec_per_unit=per_unit, bands={label: pair.gain_band(0.68)})
+    print(f"pwfc contrast: wrote {out / 'contrast.csv'}, final frames, contrast.png, contrast_gain.png")
+    print(gain_lines(process.gain_summary(pair)))
     return 0
+
+
+def gain_lines(g: dict) -> str:
+    """The headline gains with their intervals, for a terminal."""
+    if not np.isfinite(g.get("contrast_gain_3lod", np.nan)):
+        return "  gain at 3 lambda/D: not sampled (lambda/D unknown or outside the curve)"
+    lines = [f"  gain at 3 lambda/D: {g['contrast_gain_3lod']:.3g}  68 %: [{g['contrast_gain_3lod_lo']:.3g}, "
+             f"{g['contrast_gain_3lod_hi']:.3g}]  95 %: [{g['contrast_gain_3lod_lo95']:.3g}, "
+             f"{g['contrast_gain_3lod_hi95']:.3g}]"]
+    if np.isfinite(g.get("log_gain_3_7lod", np.nan)):
+        e = np.exp
+        lines.append(f"  mean gain over 3-7 lambda/D: {e(g['log_gain_3_7lod']):.3g}  68 %: "
+                     f"[{e(g['log_gain_3_7lod_lo']):.3g}, {e(g['log_gain_3_7lod_hi']):.3g}]  95 %: "
+                     f"[{e(g['log_gain_3_7lod_lo95']):.3g}, {e(g['log_gain_3_7lod_hi95']):.3g}]")
+    if g.get("raw_gain_inside_4lod") is not None:
+        lines.append(f"  inside 4 lambda/D: ADI gain {g['adi_gain_inside_4lod']:.3g}, raw-noise gain (no ADI) "
+                     f"{g['raw_gain_inside_4lod']:.3g}")
+    return "\n".join(lines)
 
 
 def run_report(args) -> int:
@@ -162,6 +186,6 @@ def run_report(args) -> int:
     from .report import build_report
 
     result = build_report(args.dir, args.out, nbranch=args.nbranch, nproc=args.nproc)
-    print(f"pwfc report: wrote {result['outputs']} (gain at 3 lambda/D: "
-          f"{result['gain_at_3_lod']:.3g})")
+    print(f"pwfc report: wrote {result['outputs']}")
+    print(gain_lines(result))
     return 0

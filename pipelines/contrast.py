@@ -69,32 +69,54 @@ def student_sigma(sep_px: np.ndarray, fwhm_px: float, sigma: float = 5.0) -> np.
 # noise curves
 
 
+def ring_apertures(frame: np.ndarray, fwhm_px: float, step_px: float = 1.0,
+                   init_rad_px: float | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The rings of ``vip_hci.metrics.noise_per_annulus``: at radii ``init_rad_px`` (1 FWHM by
+    default) + k ``step_px`` up to 2 steps inside the frame's edge, ``int(2 pi r / FWHM)``
+    FWHM-diameter apertures from position angle 0. Returns ``(sep_px, sums)``, ``sums[k]`` the
+    aperture sums of ring k (frame units). VIP's noise is ``sums[k].std()`` (ddof 0)."""
+    import vip_hci as vip
+    from photutils.aperture import CircularAperture, aperture_photometry
+
+    frame = np.asarray(frame, dtype=float)
+    if frame.ndim != 2:
+        raise PipelineInputError(f"A noise curve needs a 2-D frame, not shape {frame.shape}.")
+    init = fwhm_px if init_rad_px is None else init_rad_px
+    cy, cx = vip.var.frame_center(frame)
+    n_rings = int(np.floor((cy - init) / step_px)) - 1
+    seps, sums = [], []
+    for k in range(n_rings):
+        rad = abs(init + step_px * k)
+        n_points = 2 * np.pi * rad / fwhm_px
+        t = np.deg2rad(360.0 / n_points * np.arange(int(n_points)))
+        xy = np.c_[cx + rad * np.cos(t), cy + rad * np.sin(t)]
+        sums.append(np.asarray(aperture_photometry(frame, CircularAperture(xy, fwhm_px / 2))["aperture_sum"]))
+        seps.append(rad)
+    return np.array(seps), sums
+
+
 def noise_curve(frame: np.ndarray, fwhm_px: float, step_px: float = 1.0,
                 init_rad_px: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Noise per separation of a frame: std of the sums of FWHM-diameter apertures on a ring.
 
     Returns ``(sep_px, noise, mean)``; ``noise`` and ``mean`` (the mean aperture sum) are in the
-    frame's units summed over an aperture. Rings every ``step_px`` from ``init_rad_px`` (1 FWHM by
-    default) to 2 steps inside the frame edge (VIP's ``noise_per_annulus``).
+    frame's units summed over an aperture, on the rings of :func:`ring_apertures` (those of
+    ``vip_hci.metrics.noise_per_annulus``, which gives the same numbers).
     """
-    import vip_hci as vip
-
-    frame = np.asarray(frame, dtype=float)
-    if frame.ndim != 2:
-        raise PipelineInputError(f"A noise curve needs a 2-D frame, not shape {frame.shape}.")
-    noise, mean, sep = vip.metrics.noise_per_annulus(frame, separation=step_px, fwhm=fwhm_px,
-                                                     init_rad=init_rad_px)
-    return np.asarray(sep), np.asarray(noise), np.asarray(mean)
+    sep, sums = ring_apertures(frame, fwhm_px, step_px, init_rad_px)
+    return sep, np.array([s.std() for s in sums]), np.array([s.mean() for s in sums])
 
 
 def raw_noise_curve(cube: np.ndarray, fwhm_px: float, step_px: float = 1.0
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Median over frames of the per-frame noise curves (the paper's daytime raw noise curves).
 
-    Returns ``(sep_px, noise)`` in the cube's units summed over an aperture.
+    Returns ``(sep_px, noise, frame_noise)`` in the cube's units summed over an aperture,
+    ``frame_noise`` (n_frames, n_sep) each frame's curve.
     """
     curves = [noise_curve(frame, fwhm_px, step_px) for frame in np.asarray(cube)]
-    return curves[0][0], np.median(np.array([c[1] for c in curves]), axis=0)
+    frame_noise = np.array([c[1] for c in curves])
+    return curves[0][0], np.median(frame_noise, axis=0), frame_noise
 
 
 # --------------------------------------------------------------------------------------------
@@ -107,7 +129,10 @@ class ContrastCurve:
 
     ``noise`` is in the cube's units summed over a FWHM aperture, ``throughput`` includes the
     vortex transmission when given, contrasts are dimensionless (NaN where VIP clipped them).
-    ``final_frame`` is the median-ADI image without fake companions (cube units).
+    ``final_frame`` is the median-ADI image without fake companions (cube units). ``ring_sums``
+    holds, per sample, the aperture sums the noise is the std of (for the intervals of
+    :mod:`pipelines.uncertainty`); ``throughput_branches`` ``(nbranch, m)`` the ADI throughput of
+    each branch of fake companions at ``throughput_sep_px`` (vortex transmission excluded).
     """
 
     sep_px: np.ndarray
@@ -123,6 +148,10 @@ class ContrastCurve:
     sigma: float
     lod_px: float | None = None
     settings: dict = field(default_factory=dict)
+    ring_sums: list = field(default_factory=list)
+    throughput_sep_px: np.ndarray | None = None
+    throughput_branches: np.ndarray | None = None
+    frame_noise: np.ndarray | None = None
 
     @property
     def sep_arcsec(self) -> np.ndarray:
@@ -196,51 +225,109 @@ def check_contrast_inputs(cube: np.ndarray, angles: np.ndarray, psf: np.ndarray,
 
 def contrast_curve(cube: np.ndarray, angles: np.ndarray, psf: np.ndarray, fwhm_px: float,
                    pxscale_arcsec: float, starphot: float, *, sigma: float = 5.0,
-                   nbranch: int = 1, theta_deg: float = 0.0, inner_rad: int = 1,
-                   fc_rad_sep: int = 3, fc_snr: float = 100.0,
+                   nbranch: int = 4, theta_deg: float = 0.0, inner_rad: int = 1,
+                   fc_rad_sep: int = 3, fc_snr: float = 10.0, fc_iterations: int = 2,
+                   noise_step_px: float | None = 1.0,
                    transmission: np.ndarray | None = None, lod_px: float | None = None,
                    imlib: str = "vip-fft", interpolation: str = "lanczos4",
                    nproc: int = 1) -> ContrastCurve:
-    """Median-ADI contrast curve of ``cube`` (``vip_hci.metrics.contrast_curve``).
+    """Median-ADI contrast curve of ``cube``, at VIP's resolution.
 
-    Parameters: cube ``(n, ny, nx)`` in any flux unit; ``angles`` (deg, VIP convention); ``psf``
-    odd-sized off-axis PSF (any normalisation, VIP renormalises it); ``fwhm_px``;
-    ``pxscale_arcsec``; ``starphot`` star flux in a 1-FWHM-diameter aperture, cube units;
-    ``sigma`` Gaussian-equivalent threshold; ``nbranch`` azimuths of fake companions starting at
-    ``theta_deg`` (ccw from +x); fake companions ``fc_rad_sep`` FWHM apart (non-overlapping for
-    >= 3: VIP's template is 3 FWHM wide) at ``fc_snr`` times the noise; ``transmission`` (2, n)
-    separation (px) and vortex off-axis transmission. Crop the cube first (:mod:`pipelines.adi`).
+    ``vip_hci.metrics.contrast_curve`` step by step, with its default sampling (the noise of
+    the empty median-ADI frame on a ring every ``noise_step_px`` px from 1 FWHM, None: every
+    FWHM), its student-t threshold (Mawet et al. 2014), its order-2 spline of the throughput
+    onto the noise samples and order-1 interpolation of the vortex ``transmission`` (2, n)
+    (separation px, transmission), and its contrast ``threshold x noise / (throughput x
+    starphot)``. Two things differ (:mod:`pipelines.throughput`): the fake companions are
+    always 1 FWHM apart in separation (VIP's ``noise_sep=1`` puts them ``fc_rad_sep`` *pixels*
+    apart, overlapping), on ``nbranch`` azimuths from ``theta_deg``; and their flux is
+    ``fc_snr`` x noise on the first pass, then (``fc_iterations`` = 2) the limit flux of the
+    first pass. With ``fc_iterations = 1`` and ``noise_step_px = None`` the curve is VIP's
+    ``contrast_curve(noise_sep=None)``. Units: ``cube`` any flux unit, ``angles`` deg (VIP
+    convention), ``psf`` odd-sized off-axis PSF (any normalisation), ``fwhm_px``,
+    ``pxscale_arcsec``, ``starphot`` the star's flux in a 1-FWHM-diameter aperture in cube units.
+    Crop the cube first (:mod:`pipelines.adi`).
     """
     import vip_hci as vip
+    from scipy.interpolate import InterpolatedUnivariateSpline
 
+    from . import throughput as thr
+
+    cube = np.asarray(cube, dtype=float)
     angles = np.asarray(angles, dtype=float)
     check_contrast_inputs(cube, angles, psf, fwhm_px, pxscale_arcsec, starphot, fc_rad_sep,
                           inner_rad)
     check_imlib(imlib)
-    df, _, frame_nofc, _ = vip.metrics.contrast_curve(
-        cube, angles, psf, fwhm_px, pxscale_arcsec, float(starphot), vip.psfsub.median_sub,
-        sigma=sigma, nbranch=int(nbranch), theta=float(theta_deg), inner_rad=int(inner_rad),
-        fc_rad_sep=int(fc_rad_sep), noise_sep=None, fc_snr=fc_snr, student=True,
-        transmission=transmission, smooth=False, interp_order=2, plot=False, verbose=False,
-        full_output=True, imlib=imlib, interpolation=interpolation, nproc=nproc)
-    gauss = clipped_to_nan(np.asarray(df["sensitivity_gaussian"], dtype=float))
-    student = clipped_to_nan(np.asarray(df["sensitivity_student"], dtype=float))
+    adi_kw = dict(imlib=imlib, interpolation=interpolation, nproc=int(nproc))
+    frame_nofc = vip.psfsub.median_sub(cube=cube, angle_list=angles, fwhm=fwhm_px, verbose=False, **adi_kw)
+    fc_sep, fc_sums = ring_apertures(frame_nofc, fwhm_px, fwhm_px)
+    fc_sep, fc_sums = fc_sep[inner_rad - 1:], fc_sums[inner_rad - 1:]
+    fc_noise = np.array([s.std() for s in fc_sums])
+    branches = thr.limit_throughput(
+        cube, angles, thr.template(psf, fwhm_px), fwhm_px, fc_sep, fc_noise, frame_nofc,
+        student_sigma(fc_sep, fwhm_px, sigma), fc_snr=fc_snr, iterations=int(fc_iterations),
+        nbranch=int(nbranch), theta_deg=float(theta_deg), fc_rad_sep=int(fc_rad_sep), adi_kw=adi_kw)
+    mean_thr = np.mean(branches, axis=0)
+    if noise_step_px is None:
+        sep, sums = fc_sep, fc_sums
+    else:
+        sep, sums = ring_apertures(frame_nofc, fwhm_px, noise_step_px)
+        keep = _vip_sample_range(sep, cube.shape[-1], fwhm_px)
+        sep, sums = sep[keep], [sums[i] for i in np.flatnonzero(keep)]
+    noise = np.array([s.std() for s in sums])
+    # beyond the last throughput sample (< 1 FWHM) the throughput is held at its last value
+    through = InterpolatedUnivariateSpline(fc_sep, mean_thr, k=2, ext=3)(sep) if len(fc_sep) > 2 else mean_thr
+    if transmission is not None:
+        trans_r, trans_t = _vip_transmission(np.asarray(transmission, dtype=float), cube.shape[-1])
+        through = through * InterpolatedUnivariateSpline(trans_r, trans_t, k=1)(sep)
+    sigma_t = student_sigma(sep, fwhm_px, sigma)
+    gauss = clipped_to_nan(_vip_clip(sigma * noise / through / float(starphot)))
+    student = clipped_to_nan(_vip_clip(sigma_t * noise / through / float(starphot)))
     if np.all(np.isnan(student)):
         raise PipelineInputError(
             f"Every contrast value hit VIP's clip at 1: starphot = {starphot:g} is probably not "
             "the star's flux in the cube's units (DN per frame summed in a 1-FWHM aperture).")
     settings = dict(sigma=sigma, nbranch=nbranch, theta_deg=theta_deg, inner_rad=inner_rad,
-                    fc_rad_sep=fc_rad_sep, fc_snr=fc_snr, imlib=imlib,
-                    interpolation=interpolation, transmission=transmission is not None,
-                    n_frames=int(cube.shape[0]), frame_px=int(cube.shape[-1]))
-    return ContrastCurve(sep_px=np.asarray(df["distance"], dtype=float),
-                         noise=np.asarray(df["noise"], dtype=float),
-                         throughput=np.asarray(df["throughput"], dtype=float),
-                         contrast_gaussian=gauss, contrast_student=student,
-                         sigma_student=np.asarray(df["sigma corr"], dtype=float),
+                    fc_rad_sep=fc_rad_sep, fc_snr=fc_snr, fc_iterations=fc_iterations,
+                    noise_step_px=noise_step_px, imlib=imlib, interpolation=interpolation,
+                    transmission=transmission is not None, n_frames=int(cube.shape[0]),
+                    frame_px=int(cube.shape[-1]))
+    return ContrastCurve(sep_px=np.asarray(sep, dtype=float), noise=noise, throughput=np.asarray(through),
+                         contrast_gaussian=gauss, contrast_student=student, sigma_student=sigma_t,
                          final_frame=np.asarray(frame_nofc), fwhm_px=float(fwhm_px),
                          pxscale_arcsec=float(pxscale_arcsec), starphot=float(starphot),
-                         sigma=float(sigma), lod_px=lod_px, settings=settings)
+                         sigma=float(sigma), lod_px=lod_px, settings=settings, ring_sums=list(sums),
+                         throughput_sep_px=fc_sep, throughput_branches=branches)
+
+
+def _vip_sample_range(sep: np.ndarray, size_px: int, fwhm_px: float) -> np.ndarray:
+    """The noise samples VIP's contrast curve keeps: up to FWHM/2 inside the frame's edge
+    (radii compared as integers)."""
+    r = sep.astype(int)
+    top = min(int(r.max()), int((size_px - 1) // 2 - fwhm_px / 2))
+    while not np.any(r == top):
+        top -= 1
+    return np.arange(len(sep)) <= np.flatnonzero(r == top)[0]
+
+
+def _vip_transmission(transmission: np.ndarray, size_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """VIP's padding of a (2, n) transmission curve: a 0 at radius 0 and a 1 at the frame's
+    diagonal when missing."""
+    if transmission.ndim != 2 or transmission.shape[0] != 2:
+        raise PipelineInputError(f"The transmission must be (2, n) (separation px, value), not {transmission.shape}.")
+    r, t = list(transmission[0]), list(transmission[1])
+    if r[0] != 0:
+        r, t = [0.0] + r, [0.0] + t
+    if r[-1] < np.sqrt(2) * size_px / 2.0:
+        r, t = r + [np.sqrt(2) * size_px], t + [1.0]
+    return np.array(r), np.array(t)
+
+
+def _vip_clip(contrast_value: np.ndarray) -> np.ndarray:
+    """VIP sets contrasts below 0 or above 1 to exactly 1."""
+    out = np.array(contrast_value, dtype=float)
+    out[(out < 0) | (out > 1)] = 1.0
+    return out
 
 
 def clipped_to_nan(contrast: np.ndarray) -> np.ndarray:

@@ -91,12 +91,17 @@ def noise_curves(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], stem: str 
 
 def contrast_gain(sep: np.ndarray, gains: Mapping[str, np.ndarray], stem: str | Path, *,
                   xlabel: str = r"separation [$\lambda/D$]", mark_at: float | None = 3.0,
-                  arcsec_per_unit: float | None = None) -> Figure:
-    """Contrast gain C_int / C_pred against separation; 1 (no gain) as a dashed line."""
+                  arcsec_per_unit: float | None = None,
+                  bands: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None) -> Figure:
+    """Contrast gain C_int / C_pred against separation, each with its 68 % band when given in
+    ``bands`` (same labels: (lo, hi)); 1 (no gain) as a dashed line."""
     fig = new_figure()
     ax = fig.add_subplot()
     for i, (label, g) in enumerate(gains.items()):
-        ax.plot(sep, g, "o-", ms=3, color=f"C{i}", label=label)
+        ax.plot(sep, g, "-", lw=1.5, color=f"C{i}", label=label)
+        if bands and label in bands:
+            lo, hi = bands[label]
+            ax.fill_between(sep, lo, hi, color=f"C{i}", alpha=0.25, lw=0, label="68 % interval")
     ax.axhline(1.0, color="k", ls="--", lw=1, label="no gain")
     if mark_at is not None:
         ax.axvline(mark_at, color="grey", ls=":", lw=1,

@@ -19,12 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from . import contrast, figures, io, process, telemetry
+from . import contrast, figures, io, process, telemetry, uncertainty
 from .errors import PipelineInputError
 
 log = logging.getLogger(__name__)
 
 HALVES = ("integrator", "predictor")
+#: blocks of a telemetry stream for the interval of a ratio of medians, when the number of
+#: science frames (whose AO segments are the natural blocks) is unknown (choice)
+DEFAULT_BLOCKS = 10
 
 
 def settings_from_summary(summary: dict, psf: np.ndarray, **overrides) -> process.ContrastSettings:
@@ -54,13 +57,16 @@ def build_report(directory: str | Path, out: str | Path | None = None, **overrid
     out = Path(out) if out else root / "report"
     figdir = out / "figures"
     psf = io.read_psf(root / "psf.fits")
-    settings = settings_from_summary(io.read_summary(root / "summary.json"), psf, **overrides)
+    summary = io.read_summary(root / "summary.json")
+    settings = settings_from_summary(summary, psf, **overrides)
     result = {"dataset": str(root), "outputs": str(out)}
     pair = _contrast(root, out, figdir, psf, settings)
     result.update(process.pair_summary(pair, settings))
     tele = _read_telemetry(root)
     if tele:
-        result["table1"] = _telemetry(tele, out, figdir, pair.gain_3lod)
+        frames = summary.get("n_frames") or {}
+        blocks = min(frames.values()) if frames else DEFAULT_BLOCKS
+        result["table1"] = _telemetry(tele, out, figdir, pair.gain_3lod, int(blocks))
     result["strehl"] = _strehl(root, figdir, tele)
     io.write_json(out / "report.json", result)
     return result
@@ -96,9 +102,10 @@ def _contrast_figures(pair: process.PairResult, s: process.ContrastSettings, fig
     figures.contrast_curves({"integrator": (sep, ci.contrast_student),
                              "predictor": (sep, cp.contrast_student)}, figdir / "contrast",
                             xlabel=xlabel, arcsec_per_unit=per_unit)
-    figures.contrast_gain(sep, {r"$C_{int}/C_{pred}$": pair.gain}, figdir / "contrast_gain",
+    label = r"$C_{int}/C_{pred}$"
+    figures.contrast_gain(sep, {label: pair.gain}, figdir / "contrast_gain",
                           xlabel=xlabel, mark_at=3.0 if s.lod_px else None,
-                          arcsec_per_unit=per_unit)
+                          arcsec_per_unit=per_unit, bands={label: pair.gain_band(0.68)})
     noise = {}
     for half, curve in (("integrator", ci), ("predictor", cp)):
         r, n, _ = contrast.noise_curve(curve.final_frame, s.fwhm_px)
@@ -131,13 +138,19 @@ def controller_rows(tel: io.Telemetry, half: str) -> np.ndarray:
     return rows if rows.any() else np.ones(n, dtype=bool)
 
 
-def _telemetry(tele: dict[str, io.Telemetry], out: Path, figdir: Path, gain_3lod: float) -> dict:
+def _telemetry(tele: dict[str, io.Telemetry], out: Path, figdir: Path, gain_3lod: float,
+               n_blocks: int = DEFAULT_BLOCKS) -> dict:
     rows = {h: controller_rows(t, h) for h, t in tele.items()}
     col = lambda h, name: tele[h].streams[name][rows[h]]
     has_ref = all("cl_ref_nm" in t.streams for t in tele.values())  # simulated telemetry has CL_ref
     ref = (col("integrator", "cl_ref_nm"), col("predictor", "cl_ref_nm")) if has_ref else (None, None)
     ratios = telemetry.table1_ratios(col("integrator", "cl_filt_nm"), col("predictor", "cl_filt_nm"),
                                      col("integrator", "cl_full_nm"), col("predictor", "cl_full_nm"), *ref)
+    for name in ("filt", "full") + (("ref",) if has_ref else ()):
+        est = uncertainty.log_ratio_of_medians(col("integrator", f"cl_{name}_nm"), col("predictor", f"cl_{name}_nm"),
+                                               n_blocks)
+        lo, hi = est.interval(0.68)
+        ratios[f"{name}_median_ratio_lo"], ratios[f"{name}_median_ratio_hi"] = float(np.exp(lo)), float(np.exp(hi))
     ratios["contrast_gain_3lod"] = gain_3lod
     io.write_json(out / "table1.json", ratios)
     io.write_csv(out / "table1.csv", {k: [v] for k, v in ratios.items()})

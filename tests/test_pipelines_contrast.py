@@ -27,10 +27,14 @@ def naco():
     return cube, angles, psf
 
 
+#: VIP's contrast_curve(noise_sep=None): samples and companions every FWHM, one branch, fixed S/N
+VIP_FWHM_SAMPLING = dict(noise_step_px=None, nbranch=1, fc_iterations=1)
+
+
 @pytest.fixture(scope="module")
 def naco_settings():
     return process.ContrastSettings(fwhm_px=FWHM, pxscale_arcsec=PXSCALE, starphot=STARPHOT,
-                                    crop_radius_px=CROP)
+                                    crop_radius_px=CROP, **VIP_FWHM_SAMPLING)
 
 
 @pytest.fixture(scope="module")
@@ -39,9 +43,11 @@ def naco_curve(naco, naco_settings):
     return process.process_single(cube, angles, psf, naco_settings)
 
 
-def test_pipeline_curve_equals_vip_contrast_curve_called_directly(naco, naco_curve):
-    """Wiring only: our pipeline calls the same VIP function, so this checks the settings and the
-    crop we pass, not the physics (that is the injection-recovery and noise-only tests below)."""
+def test_pipeline_at_fwhm_sampling_equals_vip_contrast_curve(naco, naco_curve):
+    """Our contrast curve is VIP's, step by step (our throughput loop on VIP's primitives, so
+    that the companions' flux can differ per separation): with VIP's fixed S/N, one branch and
+    FWHM sampling it must give vip.metrics.contrast_curve(noise_sep=None) to rounding. Wiring
+    and rewriting only; the physics is in the injection-recovery and noise-only tests below."""
     cube, angles, psf = naco
     c = 50  # star pixel of the 101 x 101 NACO frames
     cropped = np.array(cube[:, c - CROP:c + CROP + 1, c - CROP:c + CROP + 1], dtype=float)
@@ -62,9 +68,47 @@ def test_pipeline_curve_equals_vip_contrast_curve_called_directly(naco, naco_cur
 
 
 def test_fake_companions_do_not_overlap(naco_curve):
-    """Samples (hence fake companions of one pattern, 3 samples apart) are 1 FWHM apart."""
-    np.testing.assert_allclose(np.diff(naco_curve.sep_px), FWHM)
+    """Fake-companion separations are 1 FWHM apart, so those of one pattern (fc_rad_sep = 3
+    samples apart) are 3 FWHM apart, whatever the noise sampling."""
+    np.testing.assert_allclose(np.diff(naco_curve.throughput_sep_px), FWHM)
     assert naco_curve.settings["fc_rad_sep"] * FWHM >= 3 * FWHM
+
+
+@pytest.fixture(scope="module")
+def naco_curve_px(naco):
+    """The default curve: VIP's resolution (noise every pixel), 4 branches, companions at the
+    limit flux."""
+    cube, angles, psf = naco
+    return process.process_single(cube, angles, psf, process.ContrastSettings(
+        fwhm_px=FWHM, pxscale_arcsec=PXSCALE, starphot=STARPHOT, crop_radius_px=CROP))
+
+
+def test_curve_at_vip_resolution_matches_vip_contrast_curve_at_every_sample(naco, naco_curve_px):
+    """Against vip.metrics.contrast_curve with its default sampling (noise_sep=1) and the same
+    settings (4 branches, fc_snr 10, order-2 throughput spline, no smoothing): the same samples,
+    the same noise and student threshold at every one (1e-9). The contrasts differ only by the
+    throughput: VIP's companions are 3 *pixels* apart (overlapping) at 10 x noise, ours 3 FWHM
+    apart at the limit flux (measured: ours/VIP 0.90-1.29, 1.29 at 1 FWHM where VIP's brighter
+    companions overestimate the throughput; 1.36e-2, 1.60e-3, 6.4e-4 against VIP's 1.33e-2,
+    1.62e-3, 6.1e-4 at 0.2, 0.4, 0.6 arcsec). Asserted: within 0.8-1.4 at every sample, within
+    10 % beyond 2 FWHM in the median."""
+    cube, angles, psf = naco
+    cropped = adi.crop_cube(cube, CROP)
+    df = vip.metrics.contrast_curve(
+        cropped, angles, psf, FWHM, PXSCALE, STARPHOT, vip.psfsub.median_sub, sigma=5,
+        nbranch=4, theta=0, inner_rad=1, fc_rad_sep=3, fc_snr=10, student=True, smooth=False,
+        plot=False, verbose=False, imlib="vip-fft", nproc=1)
+    ours = naco_curve_px
+    np.testing.assert_allclose(ours.sep_px, df["distance"], rtol=1e-12)
+    np.testing.assert_allclose(ours.noise, df["noise"], rtol=1e-9)
+    np.testing.assert_allclose(ours.sigma_student, df["sigma corr"], rtol=1e-9)
+    ratio = ours.contrast_student / np.asarray(df["sensitivity_student"])
+    assert np.all((ratio > 0.8) & (ratio < 1.4)), ratio
+    assert np.median(ratio[ours.sep_px > 2 * FWHM]) == pytest.approx(1.0, abs=0.1)
+    for at in (0.2, 0.4, 0.6):
+        mine = np.interp(at, ours.sep_arcsec, ours.contrast_student)
+        theirs = np.interp(at, df["distance_arcsec"], df["sensitivity_student"])
+        assert mine == pytest.approx(theirs, rel=0.1), at
 
 
 def test_student_threshold_matches_mawet_2014(naco_curve):
@@ -147,7 +191,8 @@ def noise_only():
     rng = np.random.default_rng(1)
     cube = rng.normal(0.0, SIGMA_PIX, (N_FRAMES, SIZE, SIZE))
     angles = np.linspace(0.0, 180.0, N_FRAMES)
-    curve = contrast.contrast_curve(cube, angles, _gaussian_psf(FWHM_S), FWHM_S, 0.01, STARPHOT_S)
+    curve = contrast.contrast_curve(cube, angles, _gaussian_psf(FWHM_S), FWHM_S, 0.01, STARPHOT_S,
+                                    **VIP_FWHM_SAMPLING)
     return cube, angles, curve
 
 
@@ -178,7 +223,7 @@ def test_noise_only_cube_gives_sigma_times_std_over_starphot(noise_only):
 def test_contrast_scales_with_noise_and_inversely_with_starphot(noise_only):
     cube, angles, curve = noise_only
     twice = contrast.contrast_curve(2.0 * cube, angles, _gaussian_psf(FWHM_S), FWHM_S, 0.01,
-                                    4.0 * STARPHOT_S)
+                                    4.0 * STARPHOT_S, **VIP_FWHM_SAMPLING)
     np.testing.assert_allclose(twice.noise, 2.0 * curve.noise, rtol=1e-6)
     np.testing.assert_allclose(twice.throughput, curve.throughput, rtol=1e-6)
     np.testing.assert_allclose(twice.contrast_student, 0.5 * curve.contrast_student, rtol=1e-6)
@@ -235,7 +280,7 @@ def test_transmission_lowers_the_throughput_by_its_value(naco, naco_curve):
     sep = np.linspace(0.0, 60.0, 61)
     trans = np.vstack([sep, np.full_like(sep, 0.5)])
     with_t = process.process_single(cube, angles, psf, process.ContrastSettings(
-        fwhm_px=FWHM, pxscale_arcsec=PXSCALE, starphot=STARPHOT, crop_radius_px=CROP),
+        fwhm_px=FWHM, pxscale_arcsec=PXSCALE, starphot=STARPHOT, crop_radius_px=CROP, **VIP_FWHM_SAMPLING),
         transmission=trans)
     np.testing.assert_allclose(with_t.throughput, 0.5 * naco_curve.throughput, rtol=1e-9)
     np.testing.assert_allclose(with_t.contrast_student, 2.0 * naco_curve.contrast_student,

@@ -64,7 +64,7 @@ def test_raw_noise_curve_of_white_noise_is_sigma_sqrt_sum_w2():
     rng = np.random.default_rng(7)
     s, fwhm = 2.0, 4.0
     cube = rng.normal(0.0, s, (9, 81, 81))
-    sep, noise = contrast.raw_noise_curve(cube, fwhm, step_px=4.0)
+    sep, noise, _ = contrast.raw_noise_curve(cube, fwhm, step_px=4.0)
     w = CircularAperture([(40.3, 40.7)], fwhm / 2).to_mask(method="exact")[0].data
     assert np.mean(noise[sep >= 2 * fwhm]) == pytest.approx(s * np.sqrt(np.sum(w ** 2)), rel=0.10)
     np.testing.assert_allclose(np.diff(sep), 4.0)

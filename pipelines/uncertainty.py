@@ -1,0 +1,261 @@
+"""Intervals on contrast gains: what the finite number of apertures, the fake-companion
+throughput and (with replicas) the spread between independent skies allow us to claim.
+
+A contrast gain at a separation is G = C_int / C_pred = (s_int T_pred) / (s_pred T_int): the
+threshold and ``starphot`` cancel (identical settings), leaving the two ring noises s (std of
+n aperture sums) and the two ADI throughputs T. We work with ln G.
+
+* **Noise.** For n independent Gaussian aperture sums, var(ln s) = 1 / (2 (n - 1)) (the
+  chi-square law of a sample variance). Two things correlate them. Neighbouring apertures of a
+  ring (a FWHM apart) share speckles: for Gaussian sums of correlation R(d) at distance d,
+  var(ln s) = S(0) / (2 (n - 1)) with S(d) = sum_j R(sqrt(d^2 + (j a)^2))^2 over the ring's
+  apertures j (spacing a); and the two halves share speckles (static and quasi-static ones
+  always, the turbulence too in the paired protocol): cov(ln s_int, ln s_pred) = S_ip(0) /
+  (2 (n - 1)) with the cross-correlation R_ip. So var(ln s_int - ln s_pred) = (S_ii + S_pp -
+  2 S_ip) / (2 (n - 1)). The R are measured on the two final frames themselves (their maps of
+  aperture sums, each divided by its radial profile of standard deviation), so nothing is
+  assumed about the speckles. Samples at radial distance d covary by the same formula at d.
+* **Throughput.** Each branch of fake companions measures T independently:
+  var(ln T) = var_branches(ln T_b) / n_branch (ddof 1) at each throughput sample, interpolated
+  linearly onto the noise samples; the two halves add. With one branch it cannot be measured
+  and counts as 0 (the summary says so).
+* **A separation range** (the mean of ln G over 3-7 lambda/D): the variance of the mean of the
+  samples, with the noise covariance between samples above and the throughput errors of the
+  fake-companion separations (independent) carried through the linear interpolation.
+* **Replicas** (independent skies): the mean of the replicas' ln G, with the within-replica
+  variance / R, unless Cochran's Q test (20 %) finds the replicas spread more than their own
+  errors allow (the sky itself varies between them): then the between-replica variance / R
+  (ddof 1), with Student-t quantiles (R - 1 degrees of freedom).
+
+``tests/test_uncertainty.py`` checks the coverage: on synthetic cubes with a known true gain,
+the 68 % interval holds it in 68 +- 8 % of 200 draws. Intervals are central, in ln G.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+#: coverage of the two intervals reported
+LEVELS = (0.68, 0.95)
+#: throughputs are floored here before the logarithm (a branch fully subtracted)
+MIN_THROUGHPUT = 0.01
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A natural-log quantity ``log`` with its standard error ``sd`` and the degrees of freedom
+    of its quantiles (``None``: normal)."""
+
+    log: float
+    sd: float
+    dof: float | None = None
+
+    def interval(self, level: float = 0.68) -> tuple[float, float]:
+        """Central interval of ln-value at ``level`` coverage."""
+        if not (np.isfinite(self.log) and np.isfinite(self.sd)):
+            return float("nan"), float("nan")
+        q = stats.norm.ppf(0.5 + level / 2) if self.dof is None else stats.t.ppf(0.5 + level / 2, self.dof)
+        return self.log - q * self.sd, self.log + q * self.sd
+
+    def as_gain(self) -> dict:
+        """The gain exp(log) with its 68 % and 95 % intervals (``gain_lo68``...)."""
+        out = {"gain": float(np.exp(self.log))}
+        for level in LEVELS:
+            lo, hi = self.interval(level)
+            tag = int(round(100 * level))
+            out[f"gain_lo{tag}"], out[f"gain_hi{tag}"] = float(np.exp(lo)), float(np.exp(hi))
+        return out
+
+    def as_log(self) -> dict:
+        """ln-value with its 68 % and 95 % intervals (``log_lo68``...)."""
+        out = {"log": float(self.log), "sd": float(self.sd)}
+        for level in LEVELS:
+            lo, hi = self.interval(level)
+            tag = int(round(100 * level))
+            out[f"log_lo{tag}"], out[f"log_hi{tag}"] = float(lo), float(hi)
+        return out
+
+
+#: correlations are measured out to this many FWHM (beyond, the speckles are independent)
+CORRELATION_FWHM = 3.0
+
+
+def aperture_sum_map(frame: np.ndarray, fwhm_px: float) -> np.ndarray:
+    """The sum over a FWHM-diameter disk around every pixel (frame units)."""
+    from scipy.signal import fftconvolve
+
+    h = int(np.ceil(fwhm_px / 2))
+    yy, xx = np.mgrid[-h:h + 1, -h:h + 1]
+    disk = (np.hypot(yy, xx) <= fwhm_px / 2).astype(float)
+    return fftconvolve(np.nan_to_num(np.asarray(frame, dtype=float)), disk, mode="same")
+
+
+def _standardised(frame: np.ndarray, fwhm_px: float, r_min: float, r_max: float):
+    """Aperture-sum map minus its ring mean, over its ring std (1-px rings), 0 outside
+    [r_min, r_max]; and the mask."""
+    amap = aperture_sum_map(frame, fwhm_px)
+    n = frame.shape[0]
+    yy, xx = np.mgrid[:n, :n] - n // 2
+    ring = np.rint(np.hypot(yy, xx)).astype(int)
+    mask = (ring >= r_min) & (ring <= r_max)
+    z = np.zeros_like(amap)
+    for r in np.unique(ring[mask]):
+        sel = ring == r
+        sd = amap[sel].std()
+        if sd > 0:
+            z[sel] = (amap[sel] - amap[sel].mean()) / sd
+    return np.where(mask, z, 0.0), mask.astype(float)
+
+
+def correlations(frame_a: np.ndarray, frame_b: np.ndarray, fwhm_px: float, r_min: float,
+                 r_max: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """R_aa(d), R_bb(d), R_ab(d) for d = 0, 1, ... px: the correlation of the two frames'
+    standardised aperture-sum maps at a shift of d (isotropic average, 1-px bins) over the
+    annulus [r_min, r_max] px, out to :data:`CORRELATION_FWHM` FWHM."""
+    za, mask = _standardised(frame_a, fwhm_px, r_min, r_max)
+    zb, _ = _standardised(frame_b, fwhm_px, r_min, r_max)
+    n = za.shape[0]
+    fa, fb, fm = (np.fft.rfft2(x, s=(2 * n, 2 * n)) for x in (za, zb, mask))
+    counts = np.fft.irfft2(fm * np.conj(fm), s=(2 * n, 2 * n))
+    shift = np.hypot(*np.meshgrid(np.fft.fftfreq(2 * n, 1 / (2 * n)), np.fft.fftfreq(2 * n, 1 / (2 * n)),
+                                  indexing="ij"))
+    d_max = int(np.ceil(CORRELATION_FWHM * fwhm_px))
+    bins = np.rint(shift).astype(int)
+    good = (counts > 0.05 * counts.max()) & (bins <= d_max)
+    out = []
+    for x, y in ((fa, fa), (fb, fb), (fa, fb)):
+        corr = np.fft.irfft2(x * np.conj(y), s=(2 * n, 2 * n)) / np.maximum(counts, 1.0)
+        prof = np.bincount(bins[good], corr[good], minlength=d_max + 1)
+        num = np.bincount(bins[good], minlength=d_max + 1)
+        out.append(prof[:d_max + 1] / np.maximum(num[:d_max + 1], 1))
+    return tuple(out)
+
+
+def _s(corr: np.ndarray, d: float, spacing: float, n_ap: int, auto: bool) -> float:
+    """S(d) = sum_j R(sqrt(d^2 + (j a)^2))^2 over the ring's apertures (R = 0 beyond the
+    measured range; R(0) = 1 for an autocorrelation)."""
+    j = np.arange(-(n_ap // 2), n_ap - n_ap // 2)
+    dist = np.hypot(d, j * spacing)
+    r = np.interp(dist, np.arange(len(corr)), corr, right=0.0)
+    if auto:
+        r[dist == 0] = 1.0
+    return float(np.sum(r ** 2))
+
+
+def noise_covariance(curve_int, curve_pred) -> np.ndarray:
+    """Covariance matrix of ln s_int - ln s_pred between the noise samples (module docstring)."""
+    sep = np.asarray(curve_int.sep_px, dtype=float)
+    fwhm = curve_int.fwhm_px
+    r_aa, r_bb, r_ab = correlations(curve_int.final_frame, curve_pred.final_frame, fwhm,
+                                    max(sep.min() - fwhm / 2, 0), sep.max() + fwhm / 2)
+    n_ap = np.array([min(len(a), len(b)) for a, b in zip(curve_int.ring_sums, curve_pred.ring_sums)])
+    spacing = 2 * np.pi * sep / np.maximum(n_ap, 1)
+    m = len(sep)
+    cov = np.zeros((m, m))
+    for k in range(m):
+        for l in range(k, m):
+            d = abs(sep[k] - sep[l])
+            if d > CORRELATION_FWHM * fwhm:
+                continue
+            n_kl, a = 0.5 * (n_ap[k] + n_ap[l]), 0.5 * (spacing[k] + spacing[l])
+            n_j = int(round(n_kl))
+            s = (_s(r_aa, d, a, n_j, True) + _s(r_bb, d, a, n_j, True) - 2 * _s(r_ab, d, a, n_j, False))
+            cov[k, l] = cov[l, k] = max(s, 0.0) / (2 * (n_kl - 1)) if n_kl > 2 else np.nan
+    return cov
+
+
+def throughput_log_variance(curve) -> np.ndarray:
+    """var(ln T_b mean) at each fake-companion separation of a curve (0 with a single branch)."""
+    branches = curve.throughput_branches
+    if branches is None or branches.shape[0] < 2:
+        return np.zeros(0 if branches is None else branches.shape[1])
+    logs = np.log(np.maximum(branches, MIN_THROUGHPUT))
+    return logs.var(axis=0, ddof=1) / branches.shape[0]
+
+
+def _interp_weights(x: np.ndarray, xp: np.ndarray) -> np.ndarray:
+    """Matrix W with W @ f(xp) = np.interp(x, xp, f(xp)) (linear interpolation, held at the ends)."""
+    eye = np.eye(len(xp))
+    return np.array([np.interp(x, xp, eye[i]) for i in range(len(xp))]).T
+
+
+def log_gain_covariance(curve_int, curve_pred) -> np.ndarray:
+    """Covariance of ln G between the separation samples of a pair of curves with identical
+    settings: the noise part plus both throughputs' (module docstring)."""
+    cov = noise_covariance(curve_int, curve_pred)
+    for curve in (curve_int, curve_pred):
+        var_t = throughput_log_variance(curve)
+        if var_t.size:
+            w = _interp_weights(np.asarray(curve.sep_px, float), np.asarray(curve.throughput_sep_px, float))
+            cov = cov + (w * var_t) @ w.T
+    return cov
+
+
+def at_separation(sep: np.ndarray, log_gain: np.ndarray, cov: np.ndarray, at: float) -> Estimate:
+    """ln G and its error at ``at`` (same unit as ``sep``): linear interpolation between the
+    neighbouring samples; NaN outside the sampled range."""
+    sep, log_gain = np.asarray(sep, dtype=float), np.asarray(log_gain, dtype=float)
+    ok = np.isfinite(log_gain) & np.isfinite(np.diag(cov))
+    if not np.any(ok) or not sep[ok].min() <= at <= sep[ok].max():
+        return Estimate(float("nan"), float("nan"))
+    w = np.zeros(len(sep))
+    w[ok] = _interp_weights(np.array([at]), sep[ok])[0]
+    return _linear(w, log_gain, cov)
+
+
+def over_range(sep: np.ndarray, log_gain: np.ndarray, cov: np.ndarray, lo: float, hi: float) -> Estimate:
+    """Mean ln G over the samples in [lo, hi] (same unit as ``sep``), with the variance of the
+    mean from the covariance between samples; NaN unless the samples reach both ends."""
+    sep, log_gain = np.asarray(sep, dtype=float), np.asarray(log_gain, dtype=float)
+    inside = (sep >= lo) & (sep <= hi)
+    ok = np.isfinite(log_gain) & np.isfinite(np.diag(cov))
+    if not np.any(inside) or sep.max() < hi or sep.min() > lo or not np.all(ok[inside]):
+        return Estimate(float("nan"), float("nan"))
+    return _linear(inside / inside.sum(), log_gain, cov)
+
+
+def _linear(w: np.ndarray, values: np.ndarray, cov: np.ndarray) -> Estimate:
+    keep = w != 0
+    w, values, cov = w[keep], values[keep], cov[np.ix_(keep, keep)]
+    return Estimate(float(w @ values), float(np.sqrt(max(w @ cov @ w, 0.0))))
+
+
+#: significance of Cochran's Q test for a spread between replicas beyond their own errors (20 %:
+#: with 4 replicas, 5 % misses too many real spreads; 20 % covers 68-72 % whatever the spread)
+HETEROGENEITY_P = 0.2
+
+
+def combine(estimates: list[Estimate]) -> Estimate:
+    """Replicas (independent skies) combined: the mean ln, with the within-replica error
+    sqrt(mean sd^2 / R) unless Cochran's Q (sum of squared deviations over the claimed
+    variances, chi-square with R - 1 dof when the replicas agree) says at the 20 % level that they
+    spread more than their errors allow; then the between-replica error sqrt(var / R) (ddof 1)
+    with Student-t quantiles of R - 1 dof. One replica is returned as it is."""
+    good = [e for e in estimates if np.isfinite(e.log) and np.isfinite(e.sd)]
+    if not good:
+        return Estimate(float("nan"), float("nan"))
+    if len(good) == 1:
+        return good[0]
+    logs, sds = np.array([e.log for e in good]), np.array([e.sd for e in good])
+    r, mean = len(good), float(logs.mean())
+    within = float(np.mean(sds ** 2)) / r
+    q = float(np.sum((logs - mean) ** 2 / np.maximum(sds ** 2, 1e-300)))
+    if q > stats.chi2.ppf(1 - HETEROGENEITY_P, r - 1):
+        return Estimate(mean, float(np.sqrt(logs.var(ddof=1) / r)), dof=r - 1)
+    return Estimate(mean, float(np.sqrt(within)))
+
+
+def log_ratio_of_medians(series_a: np.ndarray, series_b: np.ndarray, n_blocks: int) -> Estimate:
+    """ln(median a / median b) of two telemetry streams, with an error from ``n_blocks``
+    contiguous blocks of each (e.g. one per science frame, whose AO segments are far apart in
+    time): the variance of ln(block median) across blocks / n_blocks, a and b added."""
+    a, b = np.asarray(series_a, dtype=float), np.asarray(series_b, dtype=float)
+    a, b = a[np.isfinite(a) & (a > 0)], b[np.isfinite(b) & (b > 0)]
+    value = float(np.log(np.median(a) / np.median(b))) if len(a) and len(b) else float("nan")
+    if n_blocks < 2 or len(a) < 2 * n_blocks or len(b) < 2 * n_blocks:
+        return Estimate(value, float("nan"))
+    var = sum(np.var([np.log(np.median(blk)) for blk in np.array_split(x, n_blocks)], ddof=1) / n_blocks
+              for x in (a, b))
+    return Estimate(value, float(np.sqrt(var)))
