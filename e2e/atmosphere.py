@@ -37,6 +37,8 @@ seeing can follow a DIMM-like time series. OPD is achromatic: metres.
 """
 from __future__ import annotations
 
+import copy
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -348,6 +350,20 @@ class Atmosphere:
         self._slot_of = np.zeros(len(self.layers), dtype=np.int64)  # screen index held in each slot 0
         self._slots = List([layer.screen(j) for layer in self.layers for j in (0, 1)])  # for the kernel
         self._shapes = np.array([layer.shape for layer in self.layers for _ in (0, 1)])
+
+    def __deepcopy__(self, memo):
+        """A copy with the same future (the paired protocol forks the sky): the evolving part's
+        state and random stream are copied; the frozen screens, never written, are shared."""
+        new = self.__class__.__new__(self.__class__)
+        memo[id(self)] = new
+        for layer in self.layers:
+            for screen in layer._screens.values():
+                memo[id(screen)] = screen
+        for key, value in self.__dict__.items():
+            if key != "_slots":
+                setattr(new, key, copy.deepcopy(value, memo))
+        new._slots = List([screen for screen in self._slots])
+        return new
 
     def frozen_opd_m(self, t_s: float) -> np.ndarray:
         """The frozen-flow OPD (m, r0 = 1 m) at ``t_s``, every screen in one kernel call (the

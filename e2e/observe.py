@@ -13,10 +13,17 @@ simulated integrator segments hold fewer than its ``training_frames`` frames, th
 running (AO only, no science frame, no sky time) until it is trained, standing for the minute of
 telemetry the RTC collects during the integrator frames.
 
+``observation.protocol = "paired"``: the integrator runs (AO only) until the predictor is
+trained, then the whole state (turbulence, loop, predictor, quasi-statics, WFS and detector
+random streams, sky clock) is forked; the integrator runs the ``drop_frames`` and its science
+frames on one copy, the predictor (swapped in at the fork) the same frames on the other, so both
+see the same stretch of sky, new to the predictor.
+
 Output layout and formats: docs/FORMATS.md.
 """
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from dataclasses import dataclass, field
@@ -216,34 +223,75 @@ class Observation:
 
     # -- the sequence -------------------------------------------------------------------------
     def run(self) -> dict:
-        cfg = self.cfg
         halves = {}
         try:
             with single_threaded_blas():
-                integ = halves["integrator"] = self._new_half("integrator")
-                for _ in range(integ.n_frames):
-                    self.science_frame(integ)
-                self._finish_half(integ)
-                while not self.predictor.predictor_on:  # the rest of the training telemetry
-                    self._run_ao(self.n_ao, None)
-                    self.training_frames_run += self.n_ao
-                self.loop.set_controller(self.predictor, self.predictor_cm)
-                self.predictor_radius = predictor_loop_radius(self.predictor, self.loop, self.predictor_cm)
-                if self.predictor_radius is not None and self.predictor_radius >= 1.0:
-                    log.warning("the loop with the fitted predictor is unstable (spectral radius %.4f)",
-                                self.predictor_radius)
-                for _ in range(cfg.observation.drop_frames):
-                    self.science_frame(None)
-                pred = halves["predictor"] = self._new_half("predictor")
-                for _ in range(pred.n_frames):
-                    self.science_frame(pred)
-                self._finish_half(pred)
+                if self.cfg.observation.protocol == "paired":
+                    self._run_paired(halves)
+                else:
+                    self._run_sequential(halves)
         except BaseException:
             for half in halves.values():
                 if half.cube.tmp.exists():
                     half.cube.abort()
             raise
         return self._write_products(halves)
+
+    def _run_sequential(self, halves: dict) -> None:
+        """As on sky: the integrator's frames, training, the swap, the predictor's frames."""
+        integ = halves["integrator"] = self._new_half("integrator")
+        for _ in range(integ.n_frames):
+            self.science_frame(integ)
+        self._finish_half(integ)
+        self._train()
+        self._swap()
+        self._predictor_frames(halves)
+
+    def _run_paired(self, halves: dict) -> None:
+        """Train, fork the state, both controllers on the same stretch of sky."""
+        self._train()
+        fork = self._fork()
+        for _ in range(self.cfg.observation.drop_frames):  # the same stretch as the predictor's swap
+            self.science_frame(None)
+        integ = halves["integrator"] = self._new_half("integrator")
+        for _ in range(integ.n_frames):
+            self.science_frame(integ)
+        self._finish_half(integ)
+        self._restore(fork)
+        self._swap()
+        self._predictor_frames(halves)
+
+    def _train(self) -> None:
+        """The integrator runs (AO only, no sky time) until the predictor is trained."""
+        while not self.predictor.predictor_on:
+            self._run_ao(self.n_ao, None)
+            self.training_frames_run += self.n_ao
+
+    def _swap(self) -> None:
+        self.loop.set_controller(self.predictor, self.predictor_cm)
+        self.predictor_radius = predictor_loop_radius(self.predictor, self.loop, self.predictor_cm)
+        if self.predictor_radius is not None and self.predictor_radius >= 1.0:
+            log.warning("the loop with the fitted predictor is unstable (spectral radius %.4f)",
+                        self.predictor_radius)
+
+    def _predictor_frames(self, halves: dict) -> None:
+        for _ in range(self.cfg.observation.drop_frames):
+            self.science_frame(None)
+        pred = halves["predictor"] = self._new_half("predictor")
+        for _ in range(pred.n_frames):
+            self.science_frame(pred)
+        self._finish_half(pred)
+
+    # the state that evolves with the sky, copied at a fork (the system, read only, is shared)
+    _FORKED = ("loop", "predictor", "camera", "detector_rng", "sky_time_s", "_last_pa")
+
+    def _fork(self) -> dict:
+        shared = (self.system, self.system.grid, self.system.aperture, self.system.calibration)
+        return copy.deepcopy({name: getattr(self, name) for name in self._FORKED}, {id(o): o for o in shared})
+
+    def _restore(self, fork: dict) -> None:
+        for name, value in fork.items():
+            setattr(self, name, value)
 
     def _write_products(self, halves: dict) -> dict:
         cam = self.camera
@@ -280,6 +328,7 @@ class Observation:
             "strehl_offaxis_psf": cam.strehl(psf, perfect),
             "turbulence_repeats_after_s": self.loop.atmosphere.repeats_after_s,
             "frozen_fraction": self.cfg.atmosphere.frozen_fraction,
+            "protocol": self.cfg.observation.protocol,
             "seed": self.cfg.seed,
             "wall_seconds": time.perf_counter() - self.t_start,
             "pwfc_version": __version__,

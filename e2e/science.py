@@ -19,6 +19,8 @@ Frame synthesis and its approximation are described in ``docs/SCIENCE.md``.
 """
 from __future__ import annotations
 
+import copy
+
 from dataclasses import dataclass
 from typing import Callable
 
@@ -574,6 +576,20 @@ class ScienceCamera:
             dx, dy = sky.companion_offset(c.separation_rad, c.position_angle_deg, parallactic_angle_deg)
             sources.append((px + dx, py + dy, c.contrast))
         return self._image(opd, self._planes, self.coronagraph, sources)
+
+    def __deepcopy__(self, memo):
+        """A camera with the same future (the paired protocol forks the sky): its random stream
+        (jitter, quasi-statics) and quasi-static state are copied; optics, grids and detector,
+        never written, are shared."""
+        new = copy.copy(self)
+        memo[id(self)] = new
+        new.rng = copy.deepcopy(self.rng, memo)
+        if self.quasistatic is not None:
+            new.quasistatic = copy.copy(self.quasistatic)
+            new.quasistatic.rng = new.rng if self.quasistatic.rng is self.rng else copy.deepcopy(self.quasistatic.rng, memo)
+            new.quasistatic.coefficients = np.array(self.quasistatic.coefficients)
+        new.static_opd = np.array(self.static_opd)
+        return new
 
     def advance(self, dt_s: float) -> None:
         """Evolve the quasi-static aberrations by ``dt_s`` seconds of observing time (call it once

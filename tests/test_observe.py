@@ -166,3 +166,58 @@ def test_the_reference_slopes_encode_the_controlled_part_of_the_ncpa(ho_gain):
     assert rms(ncpa) == pytest.approx(cfg.science.ncpa_rms_nm * 1e-9, rel=0.3)
     assert rms(ref) <= rms(ncpa)
     assert rms(ncpa + ref) < (0.7 if ho_gain > 0 else 0.85) * rms(ncpa)
+
+
+def _one_frame(obs):
+    """The next science frame of an Observation, as written (a half of one frame)."""
+    from e2e.observe import Half
+    from e2e.telemetry import Telemetry
+
+    frames = []
+
+    class Cube:
+        def write(self, frame):
+            frames.append(np.array(frame))
+
+    half = Half("integrator", 1, Cube(), Telemetry(obs.n_ao, obs.system.dm.num_actuators, False, 1, {}))
+    obs.science_frame(half)
+    return frames[0], half.angles[0]
+
+
+def test_a_fork_holds_every_random_state_of_the_sky(tmp_path):
+    """The paired protocol forks the state after training: the frame made from the fork must be
+    the frame made without it, bit for bit (turbulence, loop, WFS photon noise, quasi-statics,
+    detector noise, sky clock); the frame after it differs (the sky moves on)."""
+    from e2e.observe import Observation
+
+    cfg = tiny_observation(observation={"protocol": "paired"})
+    obs = Observation(cfg, tmp_path)
+    obs._train()
+    fork = obs._fork()
+    first, pa = _one_frame(obs)
+    second, _ = _one_frame(obs)
+    obs._restore(fork)
+    again, pa_again = _one_frame(obs)
+    np.testing.assert_array_equal(again, first)
+    assert pa_again == pa
+    assert not np.array_equal(second, first)
+
+
+@pytest.fixture(scope="module")
+def paired(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paired")
+    return out, observe(tiny_observation(observation={"protocol": "paired"}), out)
+
+
+def test_paired_halves_see_the_same_sky(paired):
+    """Same parallactic angles and sky times, same seeing, different controllers (the
+    predictor's residual differs); the summary says which protocol ran."""
+    out, summary = paired
+    assert summary["protocol"] == "paired"
+    ang = [fits.getdata(out / h / "angles.fits") for h in ("integrator", "predictor")]
+    np.testing.assert_array_equal(ang[0], ang[1])
+    streams = [fits.getdata(out / h / "telemetry.fits", "STREAMS") for h in ("integrator", "predictor")]
+    np.testing.assert_array_equal(streams[0]["time_s"], streams[1]["time_s"])
+    np.testing.assert_array_equal(streams[0]["seeing_arcsec"], streams[1]["seeing_arcsec"])
+    assert not np.array_equal(streams[0]["cl_full_nm"], streams[1]["cl_full_nm"])
+    assert not streams[0]["predictor_on"].any() and streams[1]["predictor_on"].all()

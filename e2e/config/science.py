@@ -23,6 +23,12 @@ class ObservationConfig(Section):
         1, ge=0, description="Frames dropped after the controller swap, contaminated by the "
         "transient (choice: one 27 s frame covers the swap).",
     )
+    protocol: Literal["sequential", "paired"] = Field(
+        "sequential", description="sequential: as on sky, the integrator's frames, the swap, the "
+        "predictor's frames (different turbulence, quasi-statics, rotation and noise); paired: the "
+        "predictor is trained first, then both controllers run on the same stretch of sky (the "
+        "same turbulence, quasi-statics, parallactic angles and detector random numbers), an A/B "
+        "comparison no telescope can make (choice of the user; README).")
     field_rotation: bool = Field(True, description="The sky rotates (pupil tracking on sky); false: an "
                                  "internal source (daytime tests), constant angles, so the pipelines use "
                                  "the paper's raw noise curves instead of ADI.")
