@@ -1,12 +1,13 @@
-"""`pwfc run`: an observing campaign. Each ``[[dataset]]`` runs as on sky (integrator half, swap,
-predictor half, ``e2e.observe``), then the pipelines (``pipelines.report``), as one task on a Dask
-cluster (an embedded ``LocalCluster`` by default, or ``--scheduler ADDRESS``); then the campaign's
-tables and figures are built from the datasets' files.
+"""`pwfc run`: an observing campaign. Each ``[[dataset]]`` (each of its replicas) runs as on
+sky (``e2e.observe``), then the pipelines (``pipelines.report``), as one task on a Dask cluster
+(an embedded ``LocalCluster`` by default, or ``--scheduler ADDRESS``); then the campaign's
+tables and figures are built from the datasets' files (``pipelines.campaign``).
 
 Safety: a lock file keeps a second run out of DIR; a dataset is written in ``DIR/.work/NAME``
-and renamed into ``DIR/NAME`` only when complete, and the manifest (written atomically) marks
-it complete only then, so a run killed at any moment loses no completed dataset and leaves no
-half-written file in place; ``--resume`` skips the completed datasets. A task that fails is
+and renamed into ``DIR/NAME`` (a replica: ``DIR/NAME/rNN``) only when complete, and the manifest
+(written atomically) marks it complete only then, so a run killed at any moment loses no
+completed dataset or replica and leaves no half-written file in place; ``--resume`` skips the
+completed ones, replica by replica. A task that fails is
 retried once (a lost worker, a crash) and then reported as failed, never dropped; a deterministic
 failure of the dataset itself (e.g. an unstable loop) is reported at once.
 
@@ -31,17 +32,14 @@ from typing import Callable
 import numpy as np
 
 from . import __version__
-from .config.campaign import Campaign, Dataset
+from .config.campaign import Campaign
 from .errors import UserError
 from .io import atomic_path, atomic_write_json
 
 log = logging.getLogger(__name__)
 
-SUMMARY_COLUMNS = ("dataset", "filt_median_ratio", "filt_std_ratio", "full_median_ratio", "full_std_ratio",
-                   "ref_median_ratio", "ref_std_ratio", "contrast_gain_3lod", "gain", "mixing", "ho_gain",
-                   "cutoff_lod", "order", "integrator_ho_gain", "integrator_cutoff_lod")
-CONTRAST_COLUMNS = ("sep_lod", "sep_arcsec", "noise_integrator", "noise_predictor", "contrast_integrator",
-                    "contrast_predictor", "gain")
+from pipelines.campaign import CONTRAST_COLUMNS  # noqa: E402  (the campaign's tables are the pipelines')
+
 PACKAGES = ("numpy", "scipy", "hcipy", "vip_hci", "astropy", "pydantic", "dask", "distributed", "numba", "pyfftw",
             "matplotlib")
 
@@ -120,7 +118,7 @@ def run_dataset(config: dict, name: str, out_dir: str) -> dict:
     work = out / ".work" / name
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
-    progress = ProgressFile(out / ".work" / f"{name}.progress")
+    progress = ProgressFile(_progress_path(out, name))
     with threadpool_limits(limits=1):
         t0 = time.perf_counter()
         try:
@@ -133,15 +131,20 @@ def run_dataset(config: dict, name: str, out_dir: str) -> dict:
         t2 = time.perf_counter()
     timings = {"observe_s": t1 - t0, "pipelines_s": t2 - t1}
     _write_contrast_csv(work)
-    row = summary_row(name, cfg, report.get("table1", {}), report.get("gain_at_3_lod"))
+    row = summary_row(name, cfg, report)
     atomic_write_json(work / "dataset.json", {"name": name, "row": row, "timings": timings,
                                                "observe_summary": summary})
     final = out / name
     if final.exists():
         shutil.rmtree(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
     os.replace(work, final)
-    (out / ".work" / f"{name}.progress").unlink(missing_ok=True)
+    _progress_path(out, name).unlink(missing_ok=True)
     return {"name": name, "row": row, "timings": timings}
+
+
+def _progress_path(out: Path, task: str) -> Path:
+    return out / ".work" / f"{task.replace('/', '.')}.progress"
 
 
 def _write_contrast_csv(dataset_dir: Path) -> None:
@@ -155,13 +158,18 @@ def _write_contrast_csv(dataset_dir: Path) -> None:
     pio.write_csv(dataset_dir / "contrast.csv", {c: table[c] for c in CONTRAST_COLUMNS})
 
 
-def summary_row(name: str, cfg, table1: dict, gain_3lod) -> dict:
-    """One row of summary.csv: the paper's Table 1 columns for a dataset."""
+def summary_row(name: str, cfg, report: dict) -> dict:
+    """One row of summary.csv for a run: the paper's Table 1 columns with the intervals
+    (``pipelines.campaign.SUMMARY_COLUMNS``), from its report and config."""
+    table1 = report.get("table1", {})
     p = cfg.predictor
-    row = {"dataset": name}
-    for key in SUMMARY_COLUMNS[1:7]:
+    row = {"dataset": name, "protocol": cfg.observation.protocol, "replicas": 1}
+    for key in ("filt_median_ratio", "filt_median_ratio_lo", "filt_median_ratio_hi", "filt_std_ratio",
+                "full_median_ratio", "full_std_ratio", "ref_median_ratio", "ref_std_ratio"):
         row[key] = table1.get(key)
-    row["contrast_gain_3lod"] = table1.get("contrast_gain_3lod", gain_3lod)
+    for key in ("contrast_gain_3lod", "log_gain_3_7lod"):
+        for tail in ("", "_lo", "_hi", "_lo95", "_hi95"):
+            row[key + tail] = report.get(key + tail)
     row.update(gain=p.gain, mixing=p.mixing, ho_gain=p.ho_gain, cutoff_lod=p.cutoff_lod, order=p.order,
                integrator_ho_gain=cfg.controller.ho_gain, integrator_cutoff_lod=cfg.controller.cutoff_lod)
     return row
@@ -186,8 +194,9 @@ def new_manifest(campaign: Campaign) -> dict:
         "config_file": campaign.source,
         "packages": package_versions(),
         "campaign_seed": campaign.base.seed,
-        "datasets": {d.name: {"index": d.index, "seed": d.config.seed, "status": "pending",
-                              "config": d.config.model_dump(mode="json")} for d in campaign.datasets},
+        "datasets": {task: {"index": d.index, "dataset": d.name, "seed": cfg.seed, "status": "pending",
+                            "config": cfg.model_dump(mode="json")}
+                     for d in campaign.datasets for task, cfg in d.tasks()},
         "stages_s": {},
     }
 
@@ -237,8 +246,10 @@ def run_campaign(campaign: Campaign, out: Path, workers: int | None = None, sche
     with directory_lock(out), _log_to(out / "pwfc.log"):
         manifest = load_manifest(out, campaign, resume)
         _save(out, manifest)
-        todo = [d for d in campaign.datasets if manifest["datasets"][d.name]["status"] != "complete"]
-        log.info("campaign %s: %d datasets, %d to run", campaign.source, len(campaign.datasets), len(todo))
+        tasks = [(task, cfg) for d in campaign.datasets for task, cfg in d.tasks()]
+        todo = [(task, cfg) for task, cfg in tasks if manifest["datasets"][task]["status"] != "complete"]
+        log.info("campaign %s: %d datasets (%d runs), %d runs to do", campaign.source, len(campaign.datasets),
+                 len(tasks), len(todo))
         shutil.rmtree(out / ".work", ignore_errors=True)
         t0 = time.perf_counter()
         if todo:
@@ -258,13 +269,13 @@ def run_campaign(campaign: Campaign, out: Path, workers: int | None = None, sche
     return manifest
 
 
-def _run_tasks(client, as_completed, todo: list[Dataset], out: Path, manifest: dict, bars) -> None:
+def _run_tasks(client, as_completed, todo: list[tuple[str, object]], out: Path, manifest: dict, bars) -> None:
     futures = {}
-    for d in todo:
-        manifest["datasets"][d.name]["status"] = "running"
-        fut = client.submit(run_dataset, d.config.model_dump(mode="json"), d.name, str(out), key=f"dataset-{d.name}",
+    for task, cfg in todo:
+        manifest["datasets"][task]["status"] = "running"
+        fut = client.submit(run_dataset, cfg.model_dump(mode="json"), task, str(out), key=f"dataset-{task}",
                             retries=1, pure=False)
-        futures[fut] = d
+        futures[fut] = task
     _save(out, manifest)
     progress = bars(todo) if bars else None
     pending = as_completed(list(futures))
@@ -277,25 +288,25 @@ def _run_tasks(client, as_completed, todo: list[Dataset], out: Path, manifest: d
             time.sleep(0.5)
             continue
         for fut in batch:
-            d = futures[fut]
-            entry = manifest["datasets"][d.name]
+            task = futures[fut]
+            entry = manifest["datasets"][task]
             try:
                 result = fut.result()
             except Exception as exc:  # noqa: BLE001 - any failure of a task is reported, never dropped
                 entry.update(status="failed", error=f"{type(exc).__name__}: {exc}")
-                log.error("dataset %s failed after a retry: %s\n%s", d.name, exc,
+                log.error("dataset %s failed after a retry: %s\n%s", task, exc,
                           "".join(traceback.format_exception(exc)))
             else:
                 if "error" in result:
                     entry.update(status="failed", error=result["error"])
-                    log.error("dataset %s failed: %s", d.name, result["error"])
+                    log.error("dataset %s failed: %s", task, result["error"])
                 else:
                     entry.update(status="complete", timings=result["timings"], row=result["row"])
-                    log.info("dataset %s complete in %.0f s", d.name, sum(result["timings"].values()))
+                    log.info("dataset %s complete in %.0f s", task, sum(result["timings"].values()))
             done += 1
             _save(out, manifest)
             if progress:
-                progress.finish(d.name, entry["status"])
+                progress.finish(task, entry["status"])
     if progress:
         progress.close()
 
@@ -326,78 +337,10 @@ def _log_to(path: Path):
 
 # -- campaign products ---------------------------------------------------------------------------
 def build_campaign_products(campaign: Campaign, out: Path, manifest: dict) -> None:
-    """summary.csv and the campaign figures, from the completed datasets' files only."""
-    from pipelines import figures
-    from pipelines import io as pio
-    from pipelines import telemetry as ptel
+    """summary.csv and the campaign figures (``pipelines.campaign``), from the datasets all of
+    whose runs are complete."""
+    from pipelines.campaign import build_campaign_products as build
 
-    complete = [d for d in campaign.datasets if manifest["datasets"][d.name]["status"] == "complete"]
-    rows = [manifest["datasets"][d.name]["row"] for d in complete]
-    _write_summary_csv(out / "summary.csv", rows)
-    if not complete:
-        return
-    curves, gains, filt, full, psd = {}, {}, {}, {}, {}
-    series = []
-    for d in complete:
-        table = pio.read_csv(out / d.name / "contrast.csv")
-        sep = table["sep_lod"]
-        curves[f"{d.name} integrator"] = (sep, table["contrast_integrator"])
-        curves[f"{d.name} predictor"] = (sep, table["contrast_predictor"])
-        gains[d.name] = (sep, table["gain"])
-        tel = {h: pio.read_telemetry(out / d.name / h / "telemetry.fits") for h in ("integrator", "predictor")}
-        for h, t in tel.items():
-            series.append((d.name, h, t))
-        for name, store in (("cl_filt_nm", filt), ("cl_full_nm", full)):
-            a, b = tel["integrator"].streams[name], tel["predictor"].streams[name]
-            bins = ptel.shared_bins(a, b)
-            store[f"{d.name} integrator"] = ptel.normalized_histogram(a, bins)
-            store[f"{d.name} predictor"] = ptel.normalized_histogram(b, bins)
-        for h, t in tel.items():
-            if "CL_FILT" in t.vectors and t.vectors["CL_FILT"].shape[0] >= 8:
-                psd[f"CL {d.name} {h}"] = ptel.vector_psd_nm(t.vectors["CL_FILT"], t.frame_rate_hz,
-                                                             t.v2opd_um_per_volt, t.decimate["CL_FILT"])
-    xlabel = r"separation [$\lambda/D$]"
-    figures.contrast_curves(curves, out / "contrast_curves", xlabel=xlabel)
-    sep_all = next(iter(gains.values()))[0]
-    if all(np.array_equal(s, sep_all) for s, _ in gains.values()):
-        grid, on_grid = sep_all, {k: g for k, (_, g) in gains.items()}
-    else:  # datasets with other separations: one shared axis, NaN outside each one's range
-        grid = np.unique(np.concatenate([s for s, _ in gains.values()]))
-        on_grid = {k: np.interp(grid, s, g, left=np.nan, right=np.nan) for k, (s, g) in gains.items()}
-    figures.contrast_gain(grid, on_grid, out / "contrast_gains", xlabel=xlabel, mark_at=3.0)
-    figures.rms_histograms(filt, full, out / "rms_histograms")
-    _campaign_timeseries(series, out / "rms_timeseries")
-    if psd:
-        figures.psds(psd, out / "psd")
-
-
-def _campaign_timeseries(series: list, stem: Path) -> None:
-    """All datasets' CL_filt and CL_full one after the other, predictor halves shaded."""
-    from pipelines import figures
-    from pipelines import telemetry as ptel
-
-    times, filt, full, on = [], [], [], []
-    offset = 0.0
-    for _, half, t in series:
-        s = t.streams
-        ts = s["time_s"] - s["time_s"][0] + offset
-        times.append(ts)
-        filt.append(s["cl_filt_nm"])
-        full.append(s["cl_full_nm"])
-        on.append(np.full(ts.size, half == "predictor"))
-        offset = ts[-1] + 1.0 / t.frame_rate_hz
-    time_s = np.concatenate(times)
-    mask = np.concatenate(on)
-    figures.rms_timeseries(time_s, np.concatenate(filt), np.concatenate(full), ptel.true_intervals(time_s, mask),
-                           stem)
-
-
-def _write_summary_csv(path: Path, rows: list[dict]) -> None:
-    def fmt(v):
-        if v is None or (isinstance(v, float) and not np.isfinite(v)):
-            return "nan"
-        return repr(float(v)) if isinstance(v, (float, np.floating)) else str(v)
-
-    with atomic_path(path) as tmp:
-        lines = [",".join(SUMMARY_COLUMNS)] + [",".join(fmt(r.get(c)) for c in SUMMARY_COLUMNS) for r in rows]
-        tmp.write_text("\n".join(lines) + "\n")
+    done = lambda task: manifest["datasets"][task]["status"] == "complete"
+    manifest["summary"] = build(out, [(d.name, d.replicas) for d in campaign.datasets
+                                      if all(done(t) for t, _ in d.tasks())])

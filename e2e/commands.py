@@ -135,21 +135,21 @@ def cmd_observe(args) -> int:
 
 
 class CampaignBars:
-    """An overall bar (datasets) and one bar per running dataset (AO frames), fed by the
-    progress files the tasks write."""
+    """An overall bar (runs: datasets and replicas) and one bar per run (AO frames), fed by the
+    progress files the tasks write; ``tasks`` is ``[(name, config)]``."""
 
-    def __init__(self, datasets):
+    def __init__(self, tasks):
         from .observe import total_ao_frames
 
-        self.overall = progress_bar(len(datasets), "campaign", position=0)
-        self.overall.unit = "dataset"
-        self.bars = {d.name: progress_bar(total_ao_frames(d.config) + d.config.predictor.training_frames,
-                                          d.name, position=i + 1, leave=False)
-                     for i, d in enumerate(datasets)}
+        self.overall = progress_bar(len(tasks), "campaign", position=0)
+        self.overall.unit = "run"
+        self.bars = {name: progress_bar(total_ao_frames(cfg) + cfg.predictor.training_frames,
+                                        name, position=i + 1, leave=False)
+                     for i, (name, cfg) in enumerate(tasks)}
 
     def poll(self, out: Path) -> None:
         for name, bar in self.bars.items():
-            path = out / ".work" / f"{name}.progress"
+            path = out / ".work" / f"{name.replace('/', '.')}.progress"
             try:
                 done = int(path.read_text() or 0)
             except (OSError, ValueError):
@@ -180,11 +180,14 @@ def cmd_run(args) -> int:
     t0 = time.perf_counter()
     manifest = run_campaign(campaign, out, args.workers, args.scheduler, args.resume, CampaignBars)
     wall = time.perf_counter() - t0
+    from pipelines.campaign import headline
     failed = [n for n, d in manifest["datasets"].items() if d["status"] != "complete"]
-    print(f"{len(manifest['datasets']) - len(failed)} of {len(manifest['datasets'])} datasets complete in "
+    print(f"{len(manifest['datasets']) - len(failed)} of {len(manifest['datasets'])} runs complete in "
           f"{wall:.0f} s. Wrote {out}/summary.csv, the figures and manifest.json.")
+    for row in manifest.get("summary", []):
+        print(headline(row))
     if failed:
-        print(f"pwfc: failed datasets: {', '.join(failed)} (see {out}/pwfc.log); rerun with --resume.",
+        print(f"pwfc: failed runs: {', '.join(failed)} (see {out}/pwfc.log); rerun with --resume.",
               file=sys.stderr)
         return 1
     return 0

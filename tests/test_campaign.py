@@ -116,15 +116,17 @@ def test_outputs_of_a_campaign(two_runs):
     assert manifest["pwfc_version"] and manifest["packages"]["hcipy"] and manifest["campaign_seed"] == 5
     assert set(manifest["datasets"]["a"]["timings"]) == {"observe_s", "pipelines_s"}
     header = (out / "summary.csv").read_text().splitlines()[0].split(",")
-    assert header == ["dataset", "filt_median_ratio", "filt_std_ratio", "full_median_ratio", "full_std_ratio",
-                      "ref_median_ratio", "ref_std_ratio", "contrast_gain_3lod", "gain", "mixing", "ho_gain",
-                      "cutoff_lod", "order", "integrator_ho_gain", "integrator_cutoff_lod"]
+    assert header == ["dataset", "protocol", "replicas", "filt_median_ratio", "filt_median_ratio_lo",
+                      "filt_median_ratio_hi", "filt_std_ratio", "full_median_ratio", "full_std_ratio",
+                      "ref_median_ratio", "ref_std_ratio", "contrast_gain_3lod", "contrast_gain_3lod_lo",
+                      "contrast_gain_3lod_hi", "log_gain_3_7lod", "log_gain_3_7lod_lo", "log_gain_3_7lod_hi",
+                      "gain", "mixing", "ho_gain", "cutoff_lod", "order", "integrator_ho_gain", "integrator_cutoff_lod"]
     for stem in ("contrast_curves", "contrast_gains", "rms_histograms", "rms_timeseries", "psd"):
         assert (out / f"{stem}.png").stat().st_size > 0 and (out / f"{stem}.pdf").stat().st_size > 0
     for name in ("a", "b"):
         d = out / name
         assert (d / "contrast.csv").read_text().splitlines()[0] == \
-            "sep_lod,sep_arcsec,noise_integrator,noise_predictor,contrast_integrator,contrast_predictor,gain"
+            "sep_lod,sep_arcsec,noise_integrator,noise_predictor,contrast_integrator,contrast_predictor,gain,gain_lo,gain_hi"
         for f in ("integrator/telemetry.fits", "predictor/telemetry.fits", "integrator/cube.fits",
                   "predictor/angles.fits", "psf.fits"):
             assert (d / f).exists(), f
@@ -215,9 +217,50 @@ def test_a_failing_dataset_is_reported_and_the_others_complete(tmp_path):
     out = tmp_path / "out"
     proc = pwfc("run", str(cfg), "--out", str(out), "--workers", "2")
     assert proc.returncode == 1
-    assert "failed datasets: b" in proc.stderr
+    assert "failed runs: b" in proc.stderr
     m = json.loads((out / "manifest.json").read_text())
     assert m["datasets"]["a"]["status"] == "complete" and m["datasets"]["b"]["status"] == "failed"
     assert "diverged" in m["datasets"]["b"]["error"]
     rows = (out / "summary.csv").read_text().strip().splitlines()
     assert len(rows) == 2 and rows[1].startswith("a,")
+
+
+REPLICATED = BASE.replace("[observation]\n", "[observation]\nprotocol = \"paired\"\n") + """
+[[dataset]]
+name = "a"
+replicas = 2
+"""
+
+
+def test_replicas_run_as_tasks_combine_and_resume_one_by_one(tmp_path):
+    """Two replicas of a paired dataset: DIR/a/r00 and r01 (different seeds: different cubes),
+    a combined contrast.csv and one summary row whose gain lies in its interval; a replica
+    forgotten by the manifest is rerun alone on --resume."""
+    from astropy.io import fits
+
+    from pipelines import io as pio
+
+    cfg = write(tmp_path, REPLICATED)
+    out = tmp_path / "out"
+    proc = pwfc("run", str(cfg), "--out", str(out), "--workers", "2")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "2 replica(s)" in proc.stdout and "[" in proc.stdout
+    m = json.loads((out / "manifest.json").read_text())
+    assert set(m["datasets"]) == {"a/r00", "a/r01"} and m["datasets"]["a/r00"]["seed"] != m["datasets"]["a/r01"]["seed"]
+    cubes = [fits.getdata(out / "a" / r / "integrator" / "cube.fits") for r in ("r00", "r01")]
+    assert not np.array_equal(*cubes)
+    rows = (out / "summary.csv").read_text().strip().splitlines()
+    header, row = rows[0].split(","), dict(zip(rows[0].split(","), rows[1].split(",")))
+    assert len(rows) == 2 and row["dataset"] == "a" and row["replicas"] == "2" and row["protocol"] == "paired"
+    g, lo, hi = (float(row[k]) for k in ("contrast_gain_3lod", "contrast_gain_3lod_lo", "contrast_gain_3lod_hi"))
+    assert lo < g < hi
+    table = pio.read_csv(out / "a" / "contrast.csv")
+    ok = np.isfinite(table["gain"])
+    assert ok.any() and np.all(table["gain_lo"][ok] <= table["gain"][ok]) and np.all(table["gain"][ok] <= table["gain_hi"][ok])
+    m["datasets"]["a/r01"]["status"] = "pending"
+    (out / "manifest.json").write_text(json.dumps(m))
+    stamp = (out / "a" / "r00" / "dataset.json").stat().st_mtime_ns
+    proc = pwfc("run", str(cfg), "--out", str(out), "--resume", "--workers", "1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (out / "a" / "r00" / "dataset.json").stat().st_mtime_ns == stamp
+    assert (out / "summary.csv").read_text().strip().splitlines()[1].split(",")[:3] == ["a", "paired", "2"]

@@ -5,6 +5,7 @@
     name = "ds2"                        # folder name of the dataset's outputs
     frames_per_controller = 10          # NIRC2 frames per controller
     seed = 12                           # optional; default: derived from the campaign seed
+    replicas = 4                        # optional: the dataset under 4 independent seeds, combined
     [dataset.controller]                # the integrator's settings (keys of [controller])
     gain = 0.4
     [dataset.predictor]                 # the predictor's settings (keys of [predictor])
@@ -14,6 +15,10 @@
     r0_m = 0.16
 
 Every dataset is validated at load time as a whole system; an error names the dataset.
+
+``replicas = N`` runs the dataset N times, replica 0 with the dataset's seed and replica r > 0
+with a seed derived from it (new turbulence, quasi-statics and noise), each a task of its own
+(``DIR/NAME/r00`` ...), and the campaign combines them (``pipelines.uncertainty.combine``).
 """
 from __future__ import annotations
 
@@ -26,7 +31,8 @@ import numpy as np
 from . import Config, config_from_dict
 from .base import ConfigError, apply_overrides, read_toml
 
-DATASET_KEYS = {"name", "frames_per_controller", "seed"}
+DATASET_KEYS = {"name", "frames_per_controller", "seed", "replicas"}
+MAX_REPLICAS = 64
 DATASET_SECTIONS = {"telescope", "atmosphere", "vibration", "wfs", "dm", "calibration", "controller", "predictor",
                     "loop", "observation", "science", "target"}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -39,6 +45,16 @@ class Dataset:
     name: str
     index: int
     config: Config
+    replicas: int = 1
+
+    def tasks(self) -> list[tuple[str, Config]]:
+        """The runs of this dataset: ``[(name, config)]``, or one ``("NAME/rNN", config)`` per
+        replica with its own seed (replica 0 keeps the dataset's)."""
+        if self.replicas == 1:
+            return [(self.name, self.config)]
+        return [(f"{self.name}/r{r:02d}", self.config if r == 0 else
+                 self.config.model_copy(update={"seed": replica_seed(self.config.seed, r)}))
+                for r in range(self.replicas)]
 
 
 @dataclass(frozen=True)
@@ -51,6 +67,16 @@ class Campaign:
 def dataset_seed(campaign_seed: int, index: int) -> int:
     """A dataset's default seed: independent of the other datasets and of the scheduling."""
     return int(np.random.SeedSequence([campaign_seed, index]).generate_state(1, dtype=np.uint32)[0])
+
+
+#: a constant in the seed sequence of replicas, so that they never share a seed with a dataset
+_REPLICA_KEY = 7919
+
+
+def replica_seed(dataset_seed_: int, replica: int) -> int:
+    """The seed of replica ``replica`` > 0 of a dataset: independent of the dataset's and of
+    every dataset's default seed."""
+    return int(np.random.SeedSequence([dataset_seed_, _REPLICA_KEY, replica]).generate_state(1, dtype=np.uint32)[0])
 
 
 def _merge(base: dict, spec: dict) -> dict:
@@ -76,7 +102,7 @@ def _dataset(base_dict: dict, base: Config, spec, index: int, source: str, seen:
     seen.add(name)
     for key, value in spec.items():
         if key not in DATASET_KEYS | DATASET_SECTIONS:
-            raise ConfigError(f"{where}: unknown key '{key}' (a dataset takes name, frames_per_controller, seed "
+            raise ConfigError(f"{where}: unknown key '{key}' (a dataset takes name, frames_per_controller, seed, replicas "
                               f"and the sections {', '.join(sorted(DATASET_SECTIONS))}).")
         if key in DATASET_SECTIONS and not isinstance(value, dict):
             raise ConfigError(f"{where}.{key} must be a table of keys of [{key}].")
@@ -84,7 +110,10 @@ def _dataset(base_dict: dict, base: Config, spec, index: int, source: str, seen:
     if "frames_per_controller" in spec:
         merged.setdefault("observation", {})["frames_per_controller"] = spec["frames_per_controller"]
     merged["seed"] = spec["seed"] if "seed" in spec else dataset_seed(base.seed, index)
-    return Dataset(name, index, config_from_dict(merged, where))
+    replicas = spec.get("replicas", 1)
+    if isinstance(replicas, bool) or not isinstance(replicas, int) or not 1 <= replicas <= MAX_REPLICAS:
+        raise ConfigError(f"{where}.replicas = {replicas!r} is invalid: it must be a whole number from 1 to {MAX_REPLICAS}.")
+    return Dataset(name, index, config_from_dict(merged, where), replicas)
 
 
 def load_campaign(path, overrides: list[str] | tuple[str, ...] = ()) -> Campaign:
