@@ -127,6 +127,14 @@ class ClosedLoop:
         """The DM's OPD (m) on the support pixels for commands ``volts``."""
         return self._influence.opd(volts, self.system.dm.volts_to_opd_m)
 
+    def jump(self, frames: int) -> None:
+        """Move the loop's clock ``frames`` frames on without simulating them: the turbulence,
+        vibrations and seeing are those of the new time, the loop's state (DM, commands,
+        controller) what it was, so the next frames are a transient (run a burn-in)."""
+        if frames < 0:
+            raise ValueError("the loop's clock only moves forward")
+        self.k += int(frames)
+
     def step(self) -> None:
         """Advance the loop by one frame."""
         t = (self.k + 0.5) / self.frame_rate_hz

@@ -3,10 +3,14 @@
 ``drop_frames`` contaminated frames, the predictor for as many frames.
 
 Each NIRC2 frame (itime x coadds, 27 s by default) averages coronagraphic snapshots taken every
-``snapshot_every`` AO frames over a simulated AO segment of ``ao_seconds_per_frame`` (the
-approximation of docs/SCIENCE.md; exact when the segment is the whole integration). The sky
-rotates at the real pace: frame i starts ``i x itime x coadds`` seconds into the sequence and
-its snapshots are spread over the whole integration for the companions.
+``snapshot_every`` AO frames over ``ao_seconds_per_frame`` of simulated AO, cut into
+``segments_per_frame`` equal segments spread evenly over the frame's exposure: before each, the
+AO clock jumps to the segment's sky time (new turbulence, the loop's state kept) and runs
+``burn_in_frames`` outside the snapshots and the telemetry, so a frame averages that many
+independent speckle realisations (docs/SCIENCE.md; one segment covering the whole integration is
+the exact mode). The sky clock is NIRC2's: a frame's coadds span ``coadds x (itime + read)`` and
+frames follow each other every ``frame_period_s`` (reads and file overheads); the angles are
+taken at mid-span and the snapshots spread over the whole span for the companions.
 
 The predictor is trained on the POL telemetry of the integrator half, as on sky; when the
 simulated integrator segments hold fewer than its ``training_frames`` frames, the integrator keeps
@@ -100,8 +104,10 @@ class Observation:
         self.cfg, self.out, self.progress = cfg, Path(out_dir), progress
         self.t_start = time.perf_counter()
         sc = cfg.science
-        self.n_ao, self.n_snap = segment_schedule(sc.ao_seconds_per_frame, sc.snapshot_every, cfg.wfs.frame_rate_hz)
-        self.integration_s = sc.frame_integration_s
+        self.n_seg, self.seg_frames, self.seg_snaps = segment_schedule(
+            sc.ao_seconds_per_frame, sc.snapshot_every, cfg.wfs.frame_rate_hz, sc.segments(cfg.wfs.frame_rate_hz))
+        self.n_ao, self.n_snap = self.n_seg * self.seg_frames, self.n_seg * self.seg_snaps
+        self.span_s, self.period_s = sc.exposure_span_s, sc.frame_period_s
         obs = cfg.observation
         self.n_total_frames = 2 * obs.frames_per_controller + obs.drop_frames
         self.system = build_system(cfg)
@@ -114,10 +120,11 @@ class Observation:
                                          skip_frames=self.settle_frames)
         self.predictor_cm = self.system.calibration.command_matrix(cfg.predictor)
         self.loop: ClosedLoop = make_loop(cfg, self.system, pol_controller=cfg.predictor)
-        self.loop.listeners.append(self.predictor)
         self.detector_rng = rng_for(cfg.seed, "detector")
         self.sky_time_s = 0.0
         self._last_pa = None
+        self._ao_origin_k = None  # the AO frame of sky time 0, fixed at the first science frame
+        self.jumps = 0
         self.psf_samples: list[np.ndarray] = []
         self.training_frames_run = 0
         self.predictor_radius = None
@@ -156,29 +163,19 @@ class Observation:
 
     # -- frames -------------------------------------------------------------------------------
     def science_frame(self, half: Half | None) -> None:
-        """One NIRC2 frame: the AO segment with its snapshots, the noisy frame, the sky moves on."""
-        times = snapshot_times_s(self.sky_time_s, self.integration_s, self.n_snap)
+        """One NIRC2 frame: its AO segments with their snapshots, the noisy frame, the sky moves on."""
+        times = snapshot_times_s(self.sky_time_s, self.span_s, self.n_snap)
         angles = [self._geometry(t)[0] for t in times]
         acc = self.camera.new_accumulator()
-        every = self.cfg.science.snapshot_every
-        count = {"k": 0, "snap": 0}
-
-        def on_frame(loop):
-            count["k"] += 1
-            if count["k"] % every == 0 and count["snap"] < self.n_snap:
-                acc.add(self.camera.snapshot(loop.residual_opd_m, angles[count["snap"]]))
-                count["snap"] += 1
-                if half is not None and half.name == "integrator" and len(self.psf_samples) < 8 \
-                        and count["snap"] == 1:
-                    self.psf_samples.append(loop.residual_opd_m.copy())
-
-        self._run_ao(self.n_ao, half.telemetry if half is not None else None, on_frame)
-        while count["snap"] < self.n_snap:  # a segment shorter than snapshot_every frames
-            acc.add(self.camera.snapshot(self.loop.residual_opd_m, angles[count["snap"]]))
-            count["snap"] += 1
+        fs = self.cfg.wfs.frame_rate_hz
+        if self._ao_origin_k is None:
+            self._ao_origin_k = self.loop.k - int(round(self.sky_time_s * fs))
+        for i in range(self.n_seg):
+            start_s = self.sky_time_s + (i + 0.5) * self.span_s / self.n_seg - self.seg_frames / (2 * fs)
+            self._catch_up(self._ao_origin_k + int(round(start_s * fs)))
+            self._segment(acc, angles[i * self.seg_snaps:(i + 1) * self.seg_snaps], half, first=i == 0)
         frame = acc.frame(self.detector_rng)
-        mid = self.sky_time_s + self.integration_s / 2
-        pa, el, az = self._geometry(mid)
+        pa, el, az = self._geometry(self.sky_time_s + self.span_s / 2)
         if self._last_pa is not None:  # continuous angles through the +-180 deg of a transit near the zenith
             pa = self._last_pa + (pa - self._last_pa + 180.0) % 360.0 - 180.0
         self._last_pa = pa
@@ -188,8 +185,40 @@ class Observation:
             half.rows.append((pa, self._utc(self.sky_time_s), el, az))
             if not self.cfg.science.coronagraph:
                 half.noncoro.append(self._cutout(frame))
-        self.sky_time_s += self.integration_s
-        self.camera.advance(self.integration_s)
+        self.sky_time_s += self.period_s
+        self.camera.advance(self.period_s)
+
+    def _catch_up(self, target_k: int) -> None:
+        """Bring the AO clock to frame ``target_k``: nothing if it is there or ahead, the missing
+        frames if fewer than a burn-in, else a jump to ``burn_in_frames`` before it and the
+        burn-in (outside the snapshots and the telemetry)."""
+        gap = target_k - self.loop.k
+        if gap <= 0:
+            return
+        burn_in = self.cfg.science.burn_in_frames
+        if gap > burn_in:
+            self.loop.jump(gap - burn_in)
+            self.jumps += 1
+        self._run_ao(target_k - self.loop.k, None)
+
+    def _segment(self, acc, angles: list, half: Half | None, first: bool) -> None:
+        """One AO segment: ``seg_frames`` frames with a snapshot every ``snapshot_every``."""
+        every = self.cfg.science.snapshot_every
+        count = {"k": 0, "snap": 0}
+
+        def on_frame(loop):
+            count["k"] += 1
+            if count["k"] % every == 0 and count["snap"] < len(angles):
+                acc.add(self.camera.snapshot(loop.residual_opd_m, angles[count["snap"]]))
+                count["snap"] += 1
+                if half is not None and half.name == "integrator" and first and count["snap"] == 1 \
+                        and len(self.psf_samples) < 8:
+                    self.psf_samples.append(loop.residual_opd_m.copy())
+
+        self._run_ao(self.seg_frames, half.telemetry if half is not None else None, on_frame)
+        while count["snap"] < len(angles):  # a segment shorter than snapshot_every frames
+            acc.add(self.camera.snapshot(self.loop.residual_opd_m, angles[count["snap"]]))
+            count["snap"] += 1
 
     def _cutout(self, frame: np.ndarray) -> np.ndarray:
         size = self.camera.psf_size_px()
@@ -238,7 +267,9 @@ class Observation:
         return self._write_products(halves)
 
     def _run_sequential(self, halves: dict) -> None:
-        """As on sky: the integrator's frames, training, the swap, the predictor's frames."""
+        """As on sky: the integrator's frames (after the loop has settled), training, the swap,
+        the predictor's frames."""
+        self._run_ao(self.settle_frames, None)
         integ = halves["integrator"] = self._new_half("integrator")
         for _ in range(integ.n_frames):
             self.science_frame(integ)
@@ -262,7 +293,12 @@ class Observation:
         self._predictor_frames(halves)
 
     def _train(self) -> None:
-        """The integrator runs (AO only, no sky time) until the predictor is trained."""
+        """The integrator runs (AO only, no sky time) until the predictor, listening to its POL
+        telemetry from now on, is trained: one contiguous stretch of turbulence (the science
+        segments are not, their jumps would corrupt the regressors), standing for the telemetry
+        the RTC collects during the integrator frames."""
+        if self.predictor not in self.loop.listeners:
+            self.loop.listeners.append(self.predictor)
         while not self.predictor.predictor_on:
             self._run_ao(self.n_ao, None)
             self.training_frames_run += self.n_ao
@@ -283,7 +319,7 @@ class Observation:
         self._finish_half(pred)
 
     # the state that evolves with the sky, copied at a fork (the system, read only, is shared)
-    _FORKED = ("loop", "predictor", "camera", "detector_rng", "sky_time_s", "_last_pa")
+    _FORKED = ("loop", "predictor", "camera", "detector_rng", "sky_time_s", "_last_pa", "_ao_origin_k", "jumps")
 
     def _fork(self) -> dict:
         shared = (self.system, self.system.grid, self.system.aperture, self.system.calibration)
@@ -322,6 +358,11 @@ class Observation:
             "ratios": part_ratios(stats["integrator"], stats["predictor"]),
             "ao_frames_per_science_frame": self.n_ao,
             "snapshots_per_science_frame": self.n_snap,
+            "segments_per_science_frame": self.n_seg,
+            "burn_in_frames": self.cfg.science.burn_in_frames,
+            "ao_jumps": self.jumps,
+            "frame_period_s": self.period_s,
+            "exposure_span_s": self.span_s,
             "training_ao_frames_outside_science": self.training_frames_run,
             "predictor_fit_seconds": getattr(self.predictor, "fit_seconds", []),
             "predictor_loop_spectral_radius": self.predictor_radius,
@@ -359,7 +400,10 @@ def observe(cfg: Config, out_dir: str | Path, progress: Callable[[int], None] | 
 
 
 def total_ao_frames(cfg: Config) -> int:
-    """AO frames of a dataset, for a progress bar (training frames beyond the integrator half
-    not included)."""
-    n_ao, _ = segment_schedule(cfg.science.ao_seconds_per_frame, cfg.science.snapshot_every, cfg.wfs.frame_rate_hz)
-    return (2 * cfg.observation.frames_per_controller + cfg.observation.drop_frames) * n_ao
+    """AO frames of a dataset's science frames with their burn-ins, for a progress bar (the
+    training frames not included)."""
+    sc = cfg.science
+    n_seg, seg_frames, _ = segment_schedule(sc.ao_seconds_per_frame, sc.snapshot_every, cfg.wfs.frame_rate_hz,
+                                            sc.segments(cfg.wfs.frame_rate_hz))
+    per_frame = n_seg * (seg_frames + sc.burn_in_frames)
+    return (2 * cfg.observation.frames_per_controller + 2 * cfg.observation.drop_frames) * per_frame

@@ -293,17 +293,20 @@ class FrameAccumulator:
         return self.detector.frame(self.mean_rate() + self.background_e_per_s, rng)
 
 
-def segment_schedule(ao_seconds_per_frame: float, snapshot_every: int, frame_rate_hz: float) -> tuple[int, int]:
-    """AO frames to simulate per NIRC2 frame and the snapshots taken among them.
+def segment_schedule(ao_seconds_per_frame: float, snapshot_every: int, frame_rate_hz: float,
+                     segments: int = 1) -> tuple[int, int, int]:
+    """How the AO of one NIRC2 frame is simulated.
 
     Returns
     -------
-    n_ao_frames, n_snapshots : int
-        ``round(ao_seconds_per_frame x frame_rate_hz)`` AO frames, a snapshot every
-        ``snapshot_every`` of them (at least one).
+    n_segments, frames_per_segment, snapshots_per_segment : int
+        ``round(ao_seconds_per_frame x frame_rate_hz)`` AO frames cut into ``segments`` equal
+        segments (the remainder dropped), a snapshot every ``snapshot_every`` frames of each (at
+        least one).
     """
     n_ao = max(1, int(round(ao_seconds_per_frame * frame_rate_hz)))
-    return n_ao, max(1, n_ao // snapshot_every)
+    per_segment = max(1, n_ao // segments)
+    return segments, per_segment, max(1, per_segment // snapshot_every)
 
 
 def snapshot_times_s(frame_start_s: float, integration_s: float, n_snapshots: int) -> np.ndarray:

@@ -221,3 +221,52 @@ def test_paired_halves_see_the_same_sky(paired):
     np.testing.assert_array_equal(streams[0]["seeing_arcsec"], streams[1]["seeing_arcsec"])
     assert not np.array_equal(streams[0]["cl_full_nm"], streams[1]["cl_full_nm"])
     assert not streams[0]["predictor_on"].any() and streams[1]["predictor_on"].all()
+
+
+def _integrator_frames(tmp_path, n_frames, **science):
+    """``n_frames`` integrator science frames of a tiny coronagraphic system, as written."""
+    from e2e.observe import Half, Observation
+    from e2e.telemetry import Telemetry
+
+    cfg = tiny_observation(science={"itime_s": 0.2, "coadds": 10, "readout_px": 16, "subarray_px": 64,
+                                    "snapshot_every": 10, **science},
+                           atmosphere={"wind_speed_scale": 1.0})
+    obs = Observation(cfg, tmp_path)
+    obs._run_ao(obs.settle_frames, None)
+    frames = []
+
+    class Cube:
+        def write(self, frame):
+            frames.append(np.array(frame, dtype=float))
+
+    for _ in range(n_frames):
+        obs.science_frame(Half("integrator", 1, Cube(), Telemetry(obs.n_ao, obs.system.dm.num_actuators, False, 1, {})))
+    return np.array(frames), obs
+
+
+def _annulus_stats(frames, obs, lo_lod=2.0, hi_lod=6.0):
+    n = frames.shape[-1]
+    r = np.hypot(*(np.mgrid[:n, :n] - n // 2)) / obs.camera.lambda_over_d_px
+    ring = (r >= lo_lod) & (r <= hi_lod)
+    return frames.var(axis=0, ddof=1)[ring].mean(), frames.mean(axis=0)[ring].mean()
+
+
+def test_segmented_frames_have_the_statistics_of_the_exact_mode(tmp_path):
+    """2 s frames (10 x 0.2 s coadds) of the tiny system at 2-6 lambda/D: simulated exactly
+    (2000 AO frames each) and as 10 segments of 20 frames 0.2 s apart (200 AO frames and 10
+    burn-ins each). The mean halo agrees within 10 % (measured 0.1 %). The frame-to-frame
+    variance per pixel within 15 % (measured +13 %: an exact 2 s frame averages ~13 speckle
+    realisations, the speckles decorrelating in ~0.15 s here; the 10 segments are 10 of them;
+    24 frames sample the variance to ~5 %). One contiguous segment of 200 frames, the old way
+    at the same cost, averages 1-2: its variance is 2.5x the exact mode's (asserted > 1.5x), so
+    the test tells the two apart."""
+    exact, obs = _integrator_frames(tmp_path / "exact", 24, ao_seconds_per_frame=2.0, segments_per_frame=1)
+    seg, _ = _integrator_frames(tmp_path / "seg", 24, ao_seconds_per_frame=0.2, segments_per_frame=10,
+                                burn_in_frames=10)
+    one, _ = _integrator_frames(tmp_path / "one", 24, ao_seconds_per_frame=0.2, segments_per_frame=1)
+    var_exact, halo_exact = _annulus_stats(exact, obs)
+    var_seg, halo_seg = _annulus_stats(seg, obs)
+    var_one, _ = _annulus_stats(one, obs)
+    assert halo_seg / halo_exact == pytest.approx(1.0, abs=0.10)
+    assert var_seg / var_exact == pytest.approx(1.0, abs=0.15)
+    assert var_one / var_exact > 1.5

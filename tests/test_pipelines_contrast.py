@@ -285,3 +285,4 @@ def test_transmission_lowers_the_throughput_by_its_value(naco, naco_curve):
     np.testing.assert_allclose(with_t.throughput, 0.5 * naco_curve.throughput, rtol=1e-9)
     np.testing.assert_allclose(with_t.contrast_student, 2.0 * naco_curve.contrast_student,
                                rtol=1e-9)
+

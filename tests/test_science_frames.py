@@ -188,9 +188,10 @@ def test_mean_halo_converges_as_one_over_sqrt_segment_length(grid, aperture):
 
 
 def test_segment_schedule_and_snapshot_times():
-    assert segment_schedule(0.5, 10, 1000.0) == (500, 50)
-    assert segment_schedule(27.0, 10, 1000.0) == (27000, 2700)  # the exact mode
-    assert segment_schedule(0.001, 10, 1000.0) == (1, 1)
+    assert segment_schedule(0.5, 10, 1000.0) == (1, 500, 50)
+    assert segment_schedule(27.0, 10, 1000.0) == (1, 27000, 2700)  # the exact mode
+    assert segment_schedule(0.001, 10, 1000.0) == (1, 1, 1)
+    assert segment_schedule(0.25, 10, 1000.0, 5) == (5, 50, 5)
     times = snapshot_times_s(100.0, 27.0, 3)
     assert np.allclose(times, [104.5, 113.5, 122.5])
 

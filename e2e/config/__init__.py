@@ -84,6 +84,10 @@ class Config(Section):
                     f"(order {ctrl.order} x {regressors // ctrl.order}): with fewer the fit of Eq. 4 is "
                     f"underdetermined and the predictor makes the loop worse than the integrator; train longer "
                     f"or lower {name}.order")
+        try:
+            self.science.check_segments(self.wfs.frame_rate_hz)
+        except ValueError as exc:
+            raise ValueError(f"science.{exc}") from None
         return self
 
 

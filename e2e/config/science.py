@@ -37,6 +37,13 @@ class ObservationConfig(Section):
     start_utc_h: float = Field(8.0, ge=0, lt=24, description="UT hour of the first frame (choice).")
 
 
+#: NIRC2 timing (Keck, "NIRC2 Readout Efficiency", 2007, from A. Bouchez's 2005 measurements):
+#: a full-frame read 0.181 s per read pair, 1.24 s per frame and 6.68e-6 s per pixel of overhead
+NIRC2_FULL_READ_S, NIRC2_FRAME_OVERHEAD_S, NIRC2_PIXEL_OVERHEAD_S = 0.181, 1.24, 6.68e-6
+#: at most this many AO segments per frame when segments_per_frame is not given (choice)
+MAX_AUTO_SEGMENTS = 25
+
+
 class ScienceConfig(Section):
     """``[science]``: NIRC2 optics, detector and frame synthesis (see ``docs/SCIENCE.md``)."""
 
@@ -105,6 +112,27 @@ class ScienceConfig(Section):
     snapshot_every: int = Field(
         10, ge=1, description="AO frames between coronagraphic snapshots (choice: 10 ms at 1 kHz)."
     )
+    segments_per_frame: int | None = Field(
+        None, ge=1, le=1000, description="The frame's ao_seconds_per_frame of AO is simulated as this "
+        "many equal segments spread evenly over its exposure, each after a jump of the AO clock to "
+        "the segment's sky time (new turbulence) and burn_in_frames, so that a frame averages this "
+        "many independent speckle realisations instead of one. None: one segment per snapshot, at "
+        "most 25 (choice: 25 segments of a 27 s frame are 1.1 s apart, several speckle lifetimes; "
+        "README, \"Frames\"). 1 with ao_seconds_per_frame = itime_s x coadds is the exact mode."
+    )
+    burn_in_frames: int = Field(
+        10, ge=0, le=10_000, description="AO frames run after each jump, outside the snapshots and the "
+        "telemetry: the integrator re-converges ((1 - g)^k: 6e-3 after 10 frames at g = 0.4) and a "
+        "predictor's history (order + lag frames) refills (choice: 10 ms at 1 kHz)."
+    )
+    fowler_samples: int = Field(
+        2, ge=2, le=64, description="Detector reads per coadd (NIRC2 SAMPMODE 2, CDS: 2; choice: CDS, "
+        "as for L' in a high background). Sets the read time of the sky clock."
+    )
+    readout_px: int = Field(
+        1024, ge=16, le=1024, description="Side of the area NIRC2 reads (px), for the sky clock only "
+        "(paper: the full 1024 x 1024, even though subarray_px are simulated)."
+    )
     read_noise_e: float = Field(
         50.0, ge=0, description="Read noise per coadd (e-; FACTS.md: ~45-50 e- CDS, second-hand)."
     )
@@ -139,10 +167,46 @@ class ScienceConfig(Section):
             )
         return self
 
+    def segments(self, frame_rate_hz: float) -> int:
+        """AO segments per frame: ``segments_per_frame``, or one per snapshot, at most
+        :data:`MAX_AUTO_SEGMENTS`."""
+        if self.segments_per_frame is not None:
+            return self.segments_per_frame
+        n_ao = max(1, int(round(self.ao_seconds_per_frame * frame_rate_hz)))
+        return int(min(max(n_ao // self.snapshot_every, 1), MAX_AUTO_SEGMENTS))
+
+    def check_segments(self, frame_rate_hz: float) -> None:
+        """Each of several segments must hold at least one snapshot (raises ValueError)."""
+        n_ao = max(1, int(round(self.ao_seconds_per_frame * frame_rate_hz)))
+        segments = self.segments(frame_rate_hz)
+        if segments > 1 and n_ao // segments < self.snapshot_every:
+            raise ValueError(
+                f"segments_per_frame = {segments} leaves {n_ao // segments} AO frames "
+                f"per segment, fewer than snapshot_every = {self.snapshot_every}: lower segments_per_frame or "
+                "raise ao_seconds_per_frame")
+
     @property
     def frame_integration_s(self) -> float:
         """Total integration of one frame: itime_s x coadds (s)."""
         return self.itime_s * self.coadds
+
+    @property
+    def read_s(self) -> float:
+        """NIRC2 read time per coadd (s): 0.5 x reads x 0.181 s x (readout_px / 1024)^2 (Keck's NIRC2
+        readout-efficiency page, from A. Bouchez's 2005 timings; docs/SOURCES.md)."""
+        return 0.5 * self.fowler_samples * NIRC2_FULL_READ_S * (self.readout_px / 1024) ** 2
+
+    @property
+    def exposure_span_s(self) -> float:
+        """Sky time from the start of a frame's first coadd to the end of its last: coadds x
+        (itime_s + read_s) (s)."""
+        return self.coadds * (self.itime_s + self.read_s)
+
+    @property
+    def frame_period_s(self) -> float:
+        """Sky time from one frame to the next: the exposure span plus the per-frame overhead of
+        the FITS header and file, 1.24 s + 6.68e-6 s x readout_px^2 (same source)."""
+        return self.exposure_span_s + NIRC2_FRAME_OVERHEAD_S + NIRC2_PIXEL_OVERHEAD_S * self.readout_px ** 2
 
     @property
     def exact(self) -> bool:
