@@ -82,11 +82,14 @@ def median_adi(cube: np.ndarray, angles: np.ndarray, *, imlib: str = "vip-fft",
     """
     import vip_hci as vip
 
+    from .rotation import fast_vip_rotation
+
     check_cube_angles(cube, angles)
     check_imlib(imlib)
-    return vip.psfsub.median_sub(cube=cube, angle_list=np.asarray(angles, dtype=float),
-                                 imlib=imlib, interpolation=interpolation, nproc=nproc,
-                                 verbose=False)
+    with fast_vip_rotation():
+        return vip.psfsub.median_sub(cube=cube, angle_list=np.asarray(angles, dtype=float),
+                                     imlib=imlib, interpolation=interpolation, nproc=nproc,
+                                     verbose=False)
 
 
 def check_imlib(imlib: str) -> None:

@@ -246,19 +246,30 @@ def contrast_curve(cube: np.ndarray, angles: np.ndarray, psf: np.ndarray, fwhm_p
     ``contrast_curve(noise_sep=None)``. Units: ``cube`` any flux unit, ``angles`` deg (VIP
     convention), ``psf`` odd-sized off-axis PSF (any normalisation), ``fwhm_px``,
     ``pxscale_arcsec``, ``starphot`` the star's flux in a 1-FWHM-diameter aperture in cube units.
-    Crop the cube first (:mod:`pipelines.adi`).
+    Crop the cube first (:mod:`pipelines.adi`). VIP's rotations run on
+    :func:`pipelines.rotation.rotate_fft` (the same to 1e-12, faster).
     """
-    import vip_hci as vip
-    from scipy.interpolate import InterpolatedUnivariateSpline
-
-    from . import throughput as thr
+    from .rotation import fast_vip_rotation
 
     cube = np.asarray(cube, dtype=float)
     angles = np.asarray(angles, dtype=float)
     check_contrast_inputs(cube, angles, psf, fwhm_px, pxscale_arcsec, starphot, fc_rad_sep,
                           inner_rad)
     check_imlib(imlib)
-    adi_kw = dict(imlib=imlib, interpolation=interpolation, nproc=int(nproc))
+    with fast_vip_rotation():
+        return _contrast_curve(cube, angles, psf, fwhm_px, pxscale_arcsec, starphot, sigma, nbranch, theta_deg,
+                               inner_rad, fc_rad_sep, fc_snr, fc_iterations, noise_step_px, transmission, lod_px,
+                               dict(imlib=imlib, interpolation=interpolation, nproc=int(nproc)))
+
+
+def _contrast_curve(cube, angles, psf, fwhm_px, pxscale_arcsec, starphot, sigma, nbranch, theta_deg, inner_rad,
+                    fc_rad_sep, fc_snr, fc_iterations, noise_step_px, transmission, lod_px, adi_kw) -> ContrastCurve:
+    """:func:`contrast_curve` once its inputs are checked."""
+    import vip_hci as vip
+    from scipy.interpolate import InterpolatedUnivariateSpline
+
+    from . import throughput as thr
+
     frame_nofc = vip.psfsub.median_sub(cube=cube, angle_list=angles, fwhm=fwhm_px, verbose=False, **adi_kw)
     fc_sep, fc_sums = ring_apertures(frame_nofc, fwhm_px, fwhm_px)
     fc_sep, fc_sums = fc_sep[inner_rad - 1:], fc_sums[inner_rad - 1:]
@@ -289,7 +300,7 @@ def contrast_curve(cube: np.ndarray, angles: np.ndarray, psf: np.ndarray, fwhm_p
             "the star's flux in the cube's units (DN per frame summed in a 1-FWHM aperture).")
     settings = dict(sigma=sigma, nbranch=nbranch, theta_deg=theta_deg, inner_rad=inner_rad,
                     fc_rad_sep=fc_rad_sep, fc_snr=fc_snr, fc_iterations=fc_iterations,
-                    noise_step_px=noise_step_px, imlib=imlib, interpolation=interpolation,
+                    noise_step_px=noise_step_px, imlib=adi_kw["imlib"], interpolation=adi_kw["interpolation"],
                     transmission=transmission is not None, n_frames=int(cube.shape[0]),
                     frame_px=int(cube.shape[-1]))
     return ContrastCurve(sep_px=np.asarray(sep, dtype=float), noise=noise, throughput=np.asarray(through),

@@ -81,3 +81,25 @@ def test_crop_for_ten_lambda_over_d_gives_curves_that_reach_ten_lambda_over_d(fw
     last_sep_px = fwhm * contrast.n_separations(size, fwhm)
     assert last_sep_px >= 10 * lod
     assert last_sep_px - fwhm < 10 * lod  # and not much more: the crop is the smallest
+
+
+def test_fast_rotation_is_vip_s_rotation():
+    """pipelines.rotation.rotate_fft against vip_hci's rotate_fft (odd and even frames, angles in
+    every quadrant and beyond 360), and a median ADI with it against VIP's own: 1e-12 of the peak."""
+    import vip_hci as vip
+    from vip_hci.preproc import derotation
+
+    from pipelines import rotation
+
+    rng = np.random.default_rng(8)
+    for n in (31, 32, 61):
+        frame = rng.standard_normal((n, n))
+        for angle in (-30.0, 0.0, 10.0, 44.9, 45.1, 100.0, 200.0, 359.0, 400.0):
+            ref = derotation.rotate_fft(frame, angle)
+            np.testing.assert_allclose(rotation.rotate_fft(frame, angle), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    cube = rng.standard_normal((6, 33, 33))
+    angles = np.linspace(0.0, 40.0, 6)
+    ref = vip.psfsub.median_sub(cube=cube, angle_list=angles, verbose=False)
+    ours = adi.median_adi(cube, angles)
+    np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    assert derotation.rotate_fft is not rotation.rotate_fft  # VIP's own is back after the block
