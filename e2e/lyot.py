@@ -1,13 +1,13 @@
 """NIRC2 Lyot stops on an HCIPy pupil grid, as seen projected onto the Keck primary (metres).
 
 L band: the 2018 L-band Lyot stop (drawings of the mask, second-hand, see
-``shared/docs/FACTS.md``). The pupil image is 24.10 mm for the 10.95 m primary; the mask is the
+``docs/SOURCES.md``). The pupil image is 24.10 mm for the 10.95 m primary; the mask is the
 outline of 36 + 1 hexagonal segments of 3.37 mm corner to corner (1.531 m on the primary instead
 of Keck's 1.8 m, i.e. the Keck outline scaled by 0.851: ~9.31 m outer, 7.66 m inscribed), without
 gaps, a circular central obscuration of 6.98 mm (3.17 m) and six half-spiders of 0.5 mm
 (0.227 m) at Keck's spider angles (0, 60, ..., 300 deg, as ``hcipy.make_keck_aperture``).
 
-K band: no drawing of the K-band vortex's stop is in FACTS.md, so ``kband`` is our choice: a
+K band: no drawing of the K-band vortex's stop is in SOURCES.md, so ``kband`` is our choice: a
 circular outer edge of 8.72 m (inside the 9.00 m incircle of the Keck outline, 0.14 m to spare
 on the radius, about the "inscribed circle" kind of pupil mask NIRC2 offers, second-hand) with
 the same 3.17 m central obscuration and 0.227 m spiders as the 2018 stop. Why: an ideal vortex
@@ -27,7 +27,7 @@ import hcipy
 
 from .telescope import PUPIL_SUPERSAMPLING
 
-# 2018 L-band stop, projected on the primary (FACTS.md: drawings of the 2018 mask, second-hand)
+# 2018 L-band stop, projected on the primary (SOURCES.md: drawings of the 2018 mask, second-hand)
 LBAND_SEGMENT_CORNER_M = 1.531  # 3.37 mm corner-to-corner on a 24.10 mm pupil image
 LBAND_OBSCURATION_M = 3.17  # 6.98 mm
 LBAND_SPIDER_WIDTH_M = 0.227  # 0.5 mm

@@ -16,10 +16,10 @@ Photometry (Vega magnitudes, MKO system)
     filter: good to a few per cent for these widths).
 
 Background (per pixel, before the instrument throughput)
-    sky: the band's sky surface brightness in mag/arcsec^2 (L' 2.91, NIRC2 filter page, FACTS.md;
+    sky: the band's sky surface brightness in mag/arcsec^2 (L' 2.91, NIRC2 filter page, SOURCES.md;
     K 13.5, a typical Maunakea K sky, second-hand), converted with the same zero point;
     thermal: the warm telescope + AO optics as a grey body, ``emissivity`` x B_lambda(T_warm)
-    (FACTS.md: ~30 %, second-hand), at ``warm_optics_temperature_k``. Both fill the
+    (SOURCES.md: ~30 %, second-hand), at ``warm_optics_temperature_k``. Both fill the
     étendue A_stop x Omega_pixel, where A_stop is the Lyot stop's area on the primary: the stop is
     what cuts the thermal background of the pupil's edges. The 2.91 mag/arcsec^2 was measured
     through the telescope and may already contain part of its emission, so the default total may be
@@ -32,8 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-KECK_LATITUDE_DEG = 19.826561  # Keck II (FACTS.md)
-KECK_LONGITUDE_DEG = -155.474234  # Keck II (FACTS.md)
+KECK_LATITUDE_DEG = 19.826561  # Keck II (SOURCES.md)
+KECK_LONGITUDE_DEG = -155.474234  # Keck II (SOURCES.md)
 SIDEREAL_PER_SOLAR = 1.002737909350795  # sidereal seconds per SI (UT1) second (IERS)
 
 H_PLANCK = 6.62607015e-34  # J s
@@ -59,7 +59,7 @@ def parallactic_angle_deg(dec_deg, hour_angle_h, latitude_deg: float = KECK_LATI
     hour_angle_h : float or array
         Hour angle (h), positive west of the meridian.
     latitude_deg : float
-        Observatory latitude (deg); Keck II by default (FACTS.md).
+        Observatory latitude (deg); Keck II by default (SOURCES.md).
     """
     h = np.radians(np.asarray(hour_angle_h, dtype=float) * 15.0)
     dec = np.radians(np.asarray(dec_deg, dtype=float))
@@ -101,7 +101,7 @@ def elevation_azimuth_deg(dec_deg, hour_angle_h, latitude_deg: float = KECK_LATI
 
 
 def rotation_rate_at_transit_deg_per_h(dec_deg: float, latitude_deg: float = KECK_LATITUDE_DEG) -> float:
-    """|dq/dt| at transit (deg/h): 15.04 cos(phi) / |sin(phi - dec)| (FACTS.md)."""
+    """|dq/dt| at transit (deg/h): 15.04 cos(phi) / |sin(phi - dec)| (SOURCES.md)."""
     phi, dec = np.radians(latitude_deg), np.radians(dec_deg)
     return 15.041 * np.cos(phi) / abs(np.sin(phi - dec))
 
@@ -133,7 +133,7 @@ class Band:
     nirc2_filter : str
         The FILTER keyword NIRC2 writes.
     wavelength_m, width_m : float
-        Centre and full width (m), NIRC2 filter page (FACTS.md); Br gamma second-hand.
+        Centre and full width (m), NIRC2 filter page (SOURCES.md); Br gamma second-hand.
     zero_point_w_m2_um : float
         F_lambda of a 0-mag (Vega) star (W m^-2 um^-1).
     sky_mag_arcsec2 : float

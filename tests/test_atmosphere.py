@@ -169,7 +169,7 @@ def test_evolving_part_decorrelates_over_its_time_constants():
 
 
 def test_coherence_time_of_kaon303():
-    """FACTS: the KAON 303 table at r0 = 0.20 m gives v_eff = 18.1 m/s and tau0 = 3.48 ms."""
+    """SOURCES: the KAON 303 table at r0 = 0.20 m gives v_eff = 18.1 m/s and tau0 = 3.48 ms."""
     specs = layer_specs(AtmosphereConfig())
     assert coherence_time_s(specs, 0.20) == pytest.approx(3.48e-3, rel=0.01)
 

@@ -263,7 +263,7 @@ def test_gain_at_interpolates_log_gain_and_refuses_extrapolation():
 
 
 def test_lambda_over_d_in_pixels():
-    # NIRC2 L': 3.776 um / 10.95 m = 71.13 mas, at 9.971 mas/px = 7.13 px (FACTS.md)
+    # NIRC2 L': 3.776 um / 10.95 m = 71.13 mas, at 9.971 mas/px = 7.13 px (SOURCES.md)
     assert contrast.lambda_over_d_px(3.776e-6, 10.95, 0.009971) == pytest.approx(7.13, abs=0.01)
 
 

@@ -17,7 +17,7 @@ CLEAN = dict(ncpa_rms_nm=0.0, quasistatic_rms_nm=0.0)
 DARK_SKY = dict(sky_mag_arcsec2=40.0, emissivity=0.0, dark_e_per_s=0.0)
 # Vega F_lambda of the MKO filters, Tokunaga & Vacca (2005), W m^-2 um^-1 (the published numbers)
 F0 = {"Lp": 5.31e-11, "K": 4.00e-10}
-WIDTH_UM = {"Lp": 0.700, "K": 0.336}  # NIRC2 filter page (FACTS.md)
+WIDTH_UM = {"Lp": 0.700, "K": 0.336}  # NIRC2 filter page (SOURCES.md)
 CENTRE_M = {"Lp": 3.776e-6, "K": 2.196e-6}
 
 

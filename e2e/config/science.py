@@ -1,7 +1,7 @@
 """Config sections of the science path: ``[observation]``, ``[science]`` and ``[target]``.
 
-Every default says where it comes from: "paper" (van Kooten et al. 2022), "FACTS.md" (the
-project's sourced numbers, ``shared/docs/FACTS.md``), or "choice" (a modelling choice of ours,
+Every default says where it comes from: "paper" (van Kooten et al. 2022), "SOURCES" (the
+project's sourced numbers, ``docs/SOURCES.md``), or "choice" (a modelling choice of ours,
 argued in ``docs/SCIENCE.md``).
 """
 from __future__ import annotations
@@ -40,8 +40,9 @@ class ObservationConfig(Section):
 #: NIRC2 timing (Keck, "NIRC2 Readout Efficiency", 2007, from A. Bouchez's 2005 measurements):
 #: a full-frame read 0.181 s per read pair, 1.24 s per frame and 6.68e-6 s per pixel of overhead
 NIRC2_FULL_READ_S, NIRC2_FRAME_OVERHEAD_S, NIRC2_PIXEL_OVERHEAD_S = 0.181, 1.24, 6.68e-6
-#: at most this many AO segments per frame when segments_per_frame is not given (choice)
-MAX_AUTO_SEGMENTS = 25
+#: at most this many AO segments per frame when segments_per_frame is not given (choice: each
+#: jump draws new frozen-flow screens for every layer, so 25 segments cost 2.4x the AO time of one)
+MAX_AUTO_SEGMENTS = 10
 
 
 class ScienceConfig(Section):
@@ -57,7 +58,7 @@ class ScienceConfig(Section):
         1, ge=1, le=21, description="Wavelengths across the filter width (choice: 1, monochromatic)."
     )
     lyot_stop: Literal["auto", "lband_2018", "kband", "open"] = Field(
-        "auto", description="auto: the 2018 L-band stop in L' (FACTS.md), our circular K-band stop "
+        "auto", description="auto: the 2018 L-band stop in L' (SOURCES.md), our circular K-band stop "
         "in K / Br gamma (e2e/lyot.py), none without the coronagraph."
     )
     pupil_pixels: int | None = Field(
@@ -101,7 +102,7 @@ class ScienceConfig(Section):
         "the cost (choice)."
     )
     pxscale_mas: float = Field(
-        9.971, gt=0, description="NIRC2 narrow camera after 2015-04-13 (FACTS.md, Service et al. 2016)."
+        9.971, gt=0, description="NIRC2 narrow camera after 2015-04-13 (SOURCES.md, Service et al. 2016)."
     )
     itime_s: float = Field(0.3, gt=0, description="Integration per coadd (s; paper).")
     coadds: int = Field(90, ge=1, description="Coadds per frame (paper).")
@@ -117,8 +118,9 @@ class ScienceConfig(Section):
         "many equal segments spread evenly over its exposure, each after a jump of the AO clock to "
         "the segment's sky time (new turbulence) and burn_in_frames, so that a frame averages this "
         "many independent speckle realisations instead of one. None: one segment per snapshot, at "
-        "most 25 (choice: 25 segments of a 27 s frame are 1.1 s apart, several speckle lifetimes; "
-        "README, \"Frames\"). 1 with ao_seconds_per_frame = itime_s x coadds is the exact mode."
+        "most 10 (choice: 10 segments of a 27 s frame are 4-5 s apart, many speckle lifetimes, and "
+        "each jump costs new screens; README, \"Frames\"). 1 with ao_seconds_per_frame = itime_s x "
+        "coadds is the exact mode."
     )
     burn_in_frames: int = Field(
         10, ge=0, le=10_000, description="AO frames run after each jump, outside the snapshots and the "
@@ -134,23 +136,23 @@ class ScienceConfig(Section):
         "(paper: the full 1024 x 1024, even though subarray_px are simulated)."
     )
     read_noise_e: float = Field(
-        50.0, ge=0, description="Read noise per coadd (e-; FACTS.md: ~45-50 e- CDS, second-hand)."
+        50.0, ge=0, description="Read noise per coadd (e-; SOURCES.md: ~45-50 e- CDS, second-hand)."
     )
-    gain_e_per_dn: float = Field(4.0, gt=0, description="e-/DN (FACTS.md, before Nov 2023).")
-    dark_e_per_s: float = Field(0.1, ge=0, description="Dark current (e-/s; FACTS.md: < 0.1).")
+    gain_e_per_dn: float = Field(4.0, gt=0, description="e-/DN (SOURCES.md, before Nov 2023).")
+    dark_e_per_s: float = Field(0.1, ge=0, description="Dark current (e-/s; SOURCES.md: < 0.1).")
     throughput: float = Field(
         0.3, gt=0, le=1, description="Atmosphere + telescope + AO + NIRC2 + QE, excluding the Lyot "
         "stop, which the optics apply (choice, second-hand order of magnitude)."
     )
     emissivity: float = Field(
-        0.3, ge=0, le=1, description="Warm telescope + AO emissivity (FACTS.md: ~30 %, second-hand)."
+        0.3, ge=0, le=1, description="Warm telescope + AO emissivity (SOURCES.md: ~30 %, second-hand)."
     )
     warm_optics_temperature_k: float = Field(
         275.0, gt=0, description="Temperature of the warm optics (K; choice: Maunakea night, 2 C)."
     )
     sky_mag_arcsec2: float | None = Field(
         None, description="Sky surface brightness (mag/arcsec^2); None: the band's (L' 2.91, "
-        "FACTS.md; K and Br gamma 13.5, second-hand)."
+        "SOURCES.md; K and Br gamma 13.5, second-hand)."
     )
     vortex_q: int = Field(
         1024, ge=16, description="HCIPy multi-scale vortex sampling q: precomputed once, so the "

@@ -1,5 +1,5 @@
 """Config sections of the AO system: telescope, atmosphere, vibrations, PyWFS, DM, calibration,
-controller and loop. Defaults are the Keck II PyWFS values of ``shared/docs/FACTS.md``; each
+controller and loop. Defaults are the Keck II PyWFS values of ``docs/SOURCES.md``; each
 field's description says where its default comes from. Units are in the names.
 """
 from __future__ import annotations
