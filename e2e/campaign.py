@@ -29,16 +29,14 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
+from pipelines.campaign import CONTRAST_COLUMNS  # the campaign's tables are the pipelines'
 
 from . import __version__
 from .config.campaign import Campaign
 from .errors import UserError
-from .io import atomic_path, atomic_write_json
+from .io import atomic_write_json
 
 log = logging.getLogger(__name__)
-
-from pipelines.campaign import CONTRAST_COLUMNS  # noqa: E402  (the campaign's tables are the pipelines')
 
 PACKAGES = ("numpy", "scipy", "hcipy", "vip_hci", "astropy", "pydantic", "dask", "distributed", "numba", "pyfftw",
             "matplotlib")

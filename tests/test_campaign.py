@@ -250,7 +250,7 @@ def test_replicas_run_as_tasks_combine_and_resume_one_by_one(tmp_path):
     cubes = [fits.getdata(out / "a" / r / "integrator" / "cube.fits") for r in ("r00", "r01")]
     assert not np.array_equal(*cubes)
     rows = (out / "summary.csv").read_text().strip().splitlines()
-    header, row = rows[0].split(","), dict(zip(rows[0].split(","), rows[1].split(",")))
+    row = dict(zip(rows[0].split(","), rows[1].split(",")))
     assert len(rows) == 2 and row["dataset"] == "a" and row["replicas"] == "2" and row["protocol"] == "paired"
     g, lo, hi = (float(row[k]) for k in ("contrast_gain_3lod", "contrast_gain_3lod_lo", "contrast_gain_3lod_hi"))
     assert lo < g < hi
