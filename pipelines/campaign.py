@@ -6,7 +6,8 @@ Layout: ``DIR/NAME/`` per dataset, or per replica ``DIR/NAME/rNN/``, each with `
 
 * ``DIR/summary.csv``: one row per dataset (:data:`SUMMARY_COLUMNS`); a dataset of several
   replicas is combined (:func:`combine_rows`);
-* ``DIR/NAME/contrast.csv`` of a replicated dataset: the replicas combined per separation;
+* ``DIR/NAME/contrast.csv`` (:data:`CONTRAST_COLUMNS`) of a replicated dataset: the replicas
+  combined per separation;
 * the campaign figures: contrast curves, contrast gains with their 68 % bands, CL_filt/CL_full
   histograms and time series, PSDs (of replica 0 of a replicated dataset).
 """
@@ -26,7 +27,7 @@ SUMMARY_COLUMNS = ("dataset", "protocol", "replicas",
                    "log_gain_3_7lod", "log_gain_3_7lod_lo", "log_gain_3_7lod_hi",
                    "gain", "mixing", "ho_gain", "cutoff_lod", "order", "integrator_ho_gain", "integrator_cutoff_lod")
 CONTRAST_COLUMNS = ("sep_lod", "sep_arcsec", "noise_integrator", "noise_predictor", "contrast_integrator",
-                    "contrast_predictor", "gain", "gain_lo", "gain_hi")
+                    "contrast_predictor", "gain", "gain_lo", "gain_hi", "gain_raw", "flag_rotation", "flag_throughput")
 #: ratios of a replicated dataset reported as the geometric mean of the replicas, without interval
 _MEAN_RATIOS = ("filt_std_ratio", "full_median_ratio", "full_std_ratio", "ref_median_ratio", "ref_std_ratio")
 #: columns of a row with an interval: (column, how its value is stored: ratio or natural log)
@@ -65,12 +66,15 @@ def combine_rows(name: str, rows: list[dict]) -> dict:
 
 def combine_contrast(tables: list[dict]) -> dict[str, np.ndarray]:
     """``contrast.csv`` of a dataset run as replicas: per separation, the replicas' gains combined
-    (:func:`pipelines.uncertainty.combine`, 68 % band), noises and contrasts as geometric means."""
+    (:func:`pipelines.uncertainty.combine`, 68 % band), noises, contrasts and raw-noise gains as
+    geometric means, a flag where any replica is flagged."""
     n = min(len(t["gain"]) for t in tables)
     out = {c: tables[0][c][:n] for c in ("sep_lod", "sep_arcsec")}
     with np.errstate(divide="ignore", invalid="ignore"):
-        for c in ("noise_integrator", "noise_predictor", "contrast_integrator", "contrast_predictor"):
+        for c in ("noise_integrator", "noise_predictor", "contrast_integrator", "contrast_predictor", "gain_raw"):
             out[c] = np.exp(np.mean([np.log(t[c][:n]) for t in tables], axis=0))
+        for c in ("flag_rotation", "flag_throughput"):
+            out[c] = np.max([t[c][:n] for t in tables], axis=0)
         gain, lo, hi = (np.full(n, np.nan) for _ in range(3))
         for k in range(n):
             ests = [_estimate({"g": t["gain"][k], "g_lo": t["gain_lo"][k], "g_hi": t["gain_hi"][k]}, "g", "ratio")

@@ -126,7 +126,8 @@ def test_outputs_of_a_campaign(two_runs):
     for name in ("a", "b"):
         d = out / name
         assert (d / "contrast.csv").read_text().splitlines()[0] == \
-            "sep_lod,sep_arcsec,noise_integrator,noise_predictor,contrast_integrator,contrast_predictor,gain,gain_lo,gain_hi"
+            "sep_lod,sep_arcsec,noise_integrator,noise_predictor,contrast_integrator,contrast_predictor,gain,gain_lo,gain_hi," \
+            "gain_raw,flag_rotation,flag_throughput"
         for f in ("integrator/telemetry.fits", "predictor/telemetry.fits", "integrator/cube.fits",
                   "predictor/angles.fits", "psf.fits"):
             assert (d / f).exists(), f
