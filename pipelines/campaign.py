@@ -52,12 +52,8 @@ def combine_rows(name: str, rows: list[dict]) -> dict:
     out = dict(rows[0], dataset=name, replicas=len(rows))
     for key, kind in _WITH_INTERVALS:
         est = uncertainty.combine([_estimate(r, key, kind) for r in rows])
-        lo, hi = est.interval(0.68)
-        if kind == "ratio":
-            est_log, lo, hi = np.exp(est.log), np.exp(lo), np.exp(hi)
-        else:
-            est_log = est.log
-        out[key], out[f"{key}_lo"], out[f"{key}_hi"] = float(est_log), float(lo), float(hi)
+        values = np.array([est.log, *est.interval(0.68)])
+        out[key], out[f"{key}_lo"], out[f"{key}_hi"] = (float(v) for v in (np.exp(values) if kind == "ratio" else values))
     for key in _MEAN_RATIOS:
         vals = np.array([r.get(key) if r.get(key) is not None else np.nan for r in rows], dtype=float)
         out[key] = float(np.exp(np.mean(np.log(vals)))) if np.all(np.isfinite(vals)) else None
