@@ -32,7 +32,6 @@ CONTRAST_COLUMNS = ("sep_lod", "sep_arcsec", "noise_integrator", "noise_predicto
 _MEAN_RATIOS = ("filt_std_ratio", "full_median_ratio", "full_std_ratio", "ref_median_ratio", "ref_std_ratio")
 #: columns of a row with an interval: (column, how its value is stored: ratio or natural log)
 _WITH_INTERVALS = (("filt_median_ratio", "ratio"), ("contrast_gain_3lod", "ratio"), ("log_gain_3_7lod", "log"))
-_Z68 = float(uncertainty.stats.norm.ppf(0.84))
 
 
 def _estimate(row: dict, key: str, kind: str) -> uncertainty.Estimate:
@@ -42,7 +41,7 @@ def _estimate(row: dict, key: str, kind: str) -> uncertainty.Estimate:
         return uncertainty.Estimate(float("nan"), float("nan"))
     if kind == "ratio":
         value, lo, hi = np.log(value), np.log(lo), np.log(hi)
-    return uncertainty.Estimate(float(value), float((hi - lo) / (2 * _Z68)))
+    return uncertainty.Estimate.from_interval(value, lo, hi, 0.68)
 
 
 def combine_rows(name: str, rows: list[dict]) -> dict:

@@ -8,7 +8,8 @@
   algorithmic throughput measured with fake companions, and for the vortex off-axis transmission
   when given. Contrast is relative to ``starphot`` (the star's flux in a 1-FWHM-diameter aperture
   of the off-axis PSF, in the cube's units).
-* :func:`contrast_gain` and :func:`gain_at`: C_int / C_pred per separation, and at 3 lambda/D.
+* :func:`contrast_gain`: C_int / C_pred per separation (its value and interval at 3 lambda/D:
+  :mod:`pipelines.uncertainty`).
 
 Choices forced by VIP 2.1.1 (see docs/PITFALLS.md):
 
@@ -292,8 +293,8 @@ def _contrast_curve(cube, angles, psf, fwhm_px, pxscale_arcsec, starphot, sigma,
         trans_r, trans_t = _vip_transmission(np.asarray(transmission, dtype=float), cube.shape[-1])
         through = through * InterpolatedUnivariateSpline(trans_r, trans_t, k=1)(sep)
     sigma_t = student_sigma(sep, fwhm_px, sigma)
-    gauss = clipped_to_nan(_vip_clip(sigma * noise / through / float(starphot)))
-    student = clipped_to_nan(_vip_clip(sigma_t * noise / through / float(starphot)))
+    gauss = clipped_to_nan(sigma * noise / through / float(starphot))
+    student = clipped_to_nan(sigma_t * noise / through / float(starphot))
     if np.all(np.isnan(student)):
         raise PipelineInputError(
             f"Every contrast value hit VIP's clip at 1: starphot = {starphot:g} is probably not "
@@ -334,17 +335,10 @@ def _vip_transmission(transmission: np.ndarray, size_px: int) -> tuple[np.ndarra
     return np.array(r), np.array(t)
 
 
-def _vip_clip(contrast_value: np.ndarray) -> np.ndarray:
-    """VIP sets contrasts below 0 or above 1 to exactly 1."""
-    out = np.array(contrast_value, dtype=float)
-    out[(out < 0) | (out > 1)] = 1.0
-    return out
-
-
 def clipped_to_nan(contrast: np.ndarray) -> np.ndarray:
-    """VIP sets contrasts above 1 or below 0 to exactly 1: turn those into NaN (meaningless)."""
+    """Where VIP would clip a contrast to exactly 1 (above 1 or below 0), NaN (meaningless)."""
     out = np.array(contrast, dtype=float)
-    out[out >= 1.0] = np.nan
+    out[(out < 0.0) | (out >= 1.0)] = np.nan
     return out
 
 
@@ -364,18 +358,6 @@ def contrast_gain(curve_int: ContrastCurve, curve_pred: ContrastCurve,
                                  "separations; process both with identical settings and crop.")
     attr = "contrast_student" if which == "student" else "contrast_gaussian"
     return getattr(curve_int, attr) / getattr(curve_pred, attr)
-
-
-def gain_at(sep: np.ndarray, gain: np.ndarray, at: float = 3.0) -> float:
-    """Gain interpolated at separation ``at`` (same unit as ``sep``, e.g. lambda/D).
-
-    Linear interpolation of log(gain) in separation; NaN outside the sampled range.
-    """
-    sep, gain = np.asarray(sep, dtype=float), np.asarray(gain, dtype=float)
-    ok = np.isfinite(gain) & (gain > 0)
-    if ok.sum() < 1 or at < sep[ok].min() or at > sep[ok].max():
-        return float("nan")
-    return float(np.exp(np.interp(at, sep[ok], np.log(gain[ok]))))
 
 
 # --------------------------------------------------------------------------------------------

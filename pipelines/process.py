@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy import stats
 
 from . import adi, contrast, uncertainty
 from .errors import PipelineInputError
@@ -156,7 +155,7 @@ class PairResult:
     def gain_band(self, level: float = 0.68) -> tuple[np.ndarray, np.ndarray]:
         """Per-sample interval of the gain at ``level`` (normal in ln gain)."""
         sd = np.sqrt(np.diag(self.log_gain_cov)) if self.log_gain_cov is not None else np.full(len(self.gain), np.nan)
-        q = stats.norm.ppf(0.5 + level / 2)
+        q = uncertainty.quantile(level)
         return self.gain * np.exp(-q * sd), self.gain * np.exp(q * sd)
 
 

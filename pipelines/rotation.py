@@ -19,11 +19,6 @@ import numpy as np
 import scipy.fft
 
 
-def _vip_centre(n: int) -> float:
-    """VIP's ``frame_center`` along an axis of ``n`` pixels."""
-    return n / 2.0 if n % 2 == 0 else (n - 1) / 2.0
-
-
 def _vip_phase(shape: tuple[int, int], arr_ori: np.ndarray, c: float, ax: int) -> np.ndarray:
     """The phase factor of VIP's ``_fft_shear(arr, arr_ori, c, ax)``, exactly as VIP builds it."""
     ax2 = 1 - ax % 2
@@ -39,7 +34,9 @@ def _ramps(shape: tuple[int, int], orig_shape: tuple[int, int], dangle: float) -
     """VIP's x and y shear factors for an even ``shape``, fftshifted on both axes (so that
     ``fftshift(P x fftshift(X)) = P' x X``)."""
     ny, nx = shape
-    cy, cx = _vip_centre(orig_shape[0]), _vip_centre(orig_shape[1])
+    from vip_hci.var import frame_center
+
+    cy, cx = frame_center(np.empty(orig_shape))
     a = np.tan(np.deg2rad(dangle) / 2)
     b = -np.sin(np.deg2rad(dangle))
     arr_y = np.broadcast_to((np.arange(ny) - cy)[:, None], shape)

@@ -43,6 +43,13 @@ LEVELS = (0.68, 0.95)
 MIN_THROUGHPUT = 0.01
 
 
+def quantile(level: float, dof: float | None = None) -> float:
+    """Half-width, in standard errors, of a central interval at ``level`` coverage (normal, or
+    Student-t with ``dof`` degrees of freedom)."""
+    p = 0.5 + level / 2
+    return float(stats.norm.ppf(p) if dof is None else stats.t.ppf(p, dof))
+
+
 @dataclass(frozen=True)
 class Estimate:
     """A natural-log quantity ``log`` with its standard error ``sd`` and the degrees of freedom
@@ -56,8 +63,13 @@ class Estimate:
         """Central interval of ln-value at ``level`` coverage."""
         if not (np.isfinite(self.log) and np.isfinite(self.sd)):
             return float("nan"), float("nan")
-        q = stats.norm.ppf(0.5 + level / 2) if self.dof is None else stats.t.ppf(0.5 + level / 2, self.dof)
+        q = quantile(level, self.dof)
         return self.log - q * self.sd, self.log + q * self.sd
+
+    @classmethod
+    def from_interval(cls, log: float, lo: float, hi: float, level: float = 0.68) -> "Estimate":
+        """The Estimate whose normal ``level`` interval is [lo, hi] (all natural logs)."""
+        return cls(float(log), float((hi - lo) / (2 * quantile(level))))
 
     def as_gain(self) -> dict:
         """The gain exp(log) with its 68 % and 95 % intervals (``gain_lo68``...)."""

@@ -168,20 +168,23 @@ def test_the_reference_slopes_encode_the_controlled_part_of_the_ncpa(ho_gain):
     assert rms(ncpa + ref) < (0.7 if ho_gain > 0 else 0.85) * rms(ncpa)
 
 
-def _one_frame(obs):
-    """The next science frame of an Observation, as written (a half of one frame)."""
+def _science_frames(obs, n_frames):
+    """The next ``n_frames`` integrator science frames of an Observation, as written, and their
+    parallactic angles."""
     from e2e.observe import Half
     from e2e.telemetry import Telemetry
 
-    frames = []
+    frames, angles = [], []
 
     class Cube:
         def write(self, frame):
-            frames.append(np.array(frame))
+            frames.append(np.array(frame, dtype=float))
 
-    half = Half("integrator", 1, Cube(), Telemetry(obs.n_ao, obs.system.dm.num_actuators, False, 1, {}))
-    obs.science_frame(half)
-    return frames[0], half.angles[0]
+    for _ in range(n_frames):
+        half = Half("integrator", 1, Cube(), Telemetry(obs.n_ao, obs.system.dm.num_actuators, False, 1, {}))
+        obs.science_frame(half)
+        angles += half.angles
+    return np.array(frames), angles
 
 
 def test_a_fork_holds_every_random_state_of_the_sky(tmp_path):
@@ -194,10 +197,9 @@ def test_a_fork_holds_every_random_state_of_the_sky(tmp_path):
     obs = Observation(cfg, tmp_path)
     obs._train()
     fork = obs._fork()
-    first, pa = _one_frame(obs)
-    second, _ = _one_frame(obs)
+    (first, second), (pa, _) = _science_frames(obs, 2)
     obs._restore(fork)
-    again, pa_again = _one_frame(obs)
+    (again,), (pa_again,) = _science_frames(obs, 1)
     np.testing.assert_array_equal(again, first)
     assert pa_again == pa
     assert not np.array_equal(second, first)
@@ -225,23 +227,14 @@ def test_paired_halves_see_the_same_sky(paired):
 
 def _integrator_frames(tmp_path, n_frames, **science):
     """``n_frames`` integrator science frames of a tiny coronagraphic system, as written."""
-    from e2e.observe import Half, Observation
-    from e2e.telemetry import Telemetry
+    from e2e.observe import Observation
 
     cfg = tiny_observation(science={"itime_s": 0.2, "coadds": 10, "readout_px": 16, "subarray_px": 64,
                                     "snapshot_every": 10, **science},
                            atmosphere={"wind_speed_scale": 1.0})
     obs = Observation(cfg, tmp_path)
     obs._run_ao(obs.settle_frames, None)
-    frames = []
-
-    class Cube:
-        def write(self, frame):
-            frames.append(np.array(frame, dtype=float))
-
-    for _ in range(n_frames):
-        obs.science_frame(Half("integrator", 1, Cube(), Telemetry(obs.n_ao, obs.system.dm.num_actuators, False, 1, {})))
-    return np.array(frames), obs
+    return _science_frames(obs, n_frames)[0], obs
 
 
 def _annulus_stats(frames, obs, lo_lod=2.0, hi_lod=6.0):

@@ -255,11 +255,15 @@ def test_pair_with_half_the_residual_has_gain_two_and_matched_rotation():
 
 
 def test_gain_at_interpolates_log_gain_and_refuses_extrapolation():
+    from pipelines import uncertainty
+
     sep = np.array([1.0, 2.0, 4.0])
-    gain = np.array([1.0, 2.0, 8.0])
-    assert contrast.gain_at(sep, gain, 3.0) == pytest.approx(4.0)
-    assert contrast.gain_at(sep, gain, 2.0) == pytest.approx(2.0)
-    assert np.isnan(contrast.gain_at(sep, gain, 5.0))
+    log_gain = np.log([1.0, 2.0, 8.0])
+    cov = np.diag([0.01, 0.01, 0.01])
+    gain_at = lambda at: np.exp(uncertainty.at_separation(sep, log_gain, cov, at).log)
+    assert gain_at(3.0) == pytest.approx(4.0)
+    assert gain_at(2.0) == pytest.approx(2.0)
+    assert np.isnan(gain_at(5.0))
 
 
 def test_lambda_over_d_in_pixels():
