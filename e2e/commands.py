@@ -126,11 +126,16 @@ def cmd_observe(args) -> int:
     out = prepare_out_dir(args.out)
     with progress_bar(total_ao_frames(cfg), "observe") as bar:
         s = observe(cfg, out, progress=bar.update)
+    if args.raw:
+        from .nirc2_raw import write_raw
+
+        write_raw(out, cfg)
     r = s["ratios"]
     print(f"{s['n_frames']['integrator']} + {s['n_frames']['predictor']} frames in {s['band']} "
           f"({s['rotation_deg']['integrator']:.1f} + {s['rotation_deg']['predictor']:.1f} deg of rotation) in "
           f"{s['wall_seconds']:.0f} s; integrator / predictor median CL_filt {r['filt_median_ratio']:.3f}, "
-          f"CL_full {r['full_median_ratio']:.3f}, CL_ref {r['ref_median_ratio']:.3f}. Wrote {out}.")
+          f"CL_full {r['full_median_ratio']:.3f}, CL_ref {r['ref_median_ratio']:.3f}. Wrote {out}"
+          f"{' (and the NIRC2 raw files in raw/)' if args.raw else ''}.")
     return 0
 
 
@@ -219,4 +224,6 @@ def register(sub) -> None:
     p = sub.add_parser("observe", help="one ADI dataset: integrator half, swap, predictor half (NIRC2 cubes)")
     add_config_arguments(p)
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--raw", action="store_true",
+                   help="also write one NIRC2 raw file per frame, raw/n0001.fits... (pyKLIP reads them)")
     p.set_defaults(func=cmd_observe)

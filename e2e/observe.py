@@ -145,18 +145,12 @@ class Observation:
         """Parallactic angle, elevation and azimuth (deg) at sky time ``t_s`` (an internal source,
         ``field_rotation = false``, stays at its start)."""
         t = self.cfg.target
-        if not self.cfg.observation.field_rotation:
-            t_s = 0.0
-        ha = sky.hour_angle_h(t.hour_angle_start_h, t_s)
-        pa = float(sky.parallactic_angle_deg(t.dec_deg, ha))
-        el, az = sky.elevation_azimuth_deg(t.dec_deg, ha)
-        return pa, float(el), float(az)
+        pa, el, az, _ = sky.pointing(t.dec_deg, t.hour_angle_start_h, t_s if self.cfg.observation.field_rotation else 0.0)
+        return pa, el, az
 
     def _utc(self, t_s: float) -> str:
-        h = (self.cfg.observation.start_utc_h + t_s / 3600.0) % 24
-        hh, mm = int(h), int((h % 1) * 60)
-        ss = (h * 3600) % 60
-        return f"{self.cfg.observation.date_obs}T{hh:02d}:{mm:02d}:{ss:06.3f}"
+        obs = self.cfg.observation
+        return sky.utc_at(obs.date_obs, obs.start_utc_h, t_s).isoformat(timespec="milliseconds")
 
     def _run_ao(self, n: int, telemetry: Telemetry | None, on_frame=None) -> None:
         self.loop.run(n, telemetry, on_frame=on_frame, progress=self.progress)
@@ -182,7 +176,7 @@ class Observation:
         if half is not None:
             half.cube.write(frame)
             half.angles.append(pa)
-            half.rows.append((pa, self._utc(self.sky_time_s), el, az))
+            half.rows.append((pa, self._utc(self.sky_time_s), el, az, self.sky_time_s))
             if not self.cfg.science.coronagraph:
                 half.noncoro.append(self._cutout(frame))
         self.sky_time_s += self.period_s
@@ -240,7 +234,8 @@ class Observation:
         cols = [fits.Column(name="PARANG", format="D", unit="deg", array=pa),
                 fits.Column(name="DATE-OBS", format="23A", array=np.array([r[1] for r in half.rows])),
                 fits.Column(name="EL", format="D", unit="deg", array=np.array([r[2] for r in half.rows])),
-                fits.Column(name="AZ", format="D", unit="deg", array=np.array([r[3] for r in half.rows]))]
+                fits.Column(name="AZ", format="D", unit="deg", array=np.array([r[3] for r in half.rows])),
+                fits.Column(name="T_START", format="D", unit="s", array=np.array([r[4] for r in half.rows]))]
         table = fits.BinTableHDU.from_columns(cols, name="FRAMES")
         half.cube.close([table])
         _set_primary_keywords(half.cube.path, pa, half.rows)

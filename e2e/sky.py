@@ -28,6 +28,7 @@ Background (per pixel, before the instrument throughput)
 """
 from __future__ import annotations
 
+import datetime
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,6 +99,37 @@ def elevation_azimuth_deg(dec_deg, hour_angle_h, latitude_deg: float = KECK_LATI
     az = np.degrees(np.arctan2(-np.cos(dec) * np.sin(h),
                                np.sin(dec) * np.cos(phi) - np.cos(dec) * np.cos(h) * np.sin(phi)))
     return el, np.mod(az, 360.0)
+
+
+def pointing(dec_deg: float, hour_angle_start_h: float, elapsed_s: float,
+             latitude_deg: float = KECK_LATITUDE_DEG) -> tuple[float, float, float, float]:
+    """Where the telescope points ``elapsed_s`` seconds of clock time after the start.
+
+    Returns
+    -------
+    parallactic_angle_deg, elevation_deg, azimuth_deg, hour_angle_h : float
+        Parallactic angle (deg, in (-180, 180]), geometric elevation and azimuth (deg) and hour
+        angle (h, positive west).
+    """
+    ha = float(hour_angle_h(hour_angle_start_h, elapsed_s))
+    el, az = elevation_azimuth_deg(dec_deg, ha, latitude_deg)
+    return float(parallactic_angle_deg(dec_deg, ha, latitude_deg)), float(el), float(az), ha
+
+
+def utc_at(date_obs: str, start_utc_h: float, elapsed_s: float) -> datetime.datetime:
+    """UT ``elapsed_s`` seconds after ``start_utc_h`` (h) of the UT date ``date_obs``
+    (YYYY-MM-DD); the date advances past midnight."""
+    day = datetime.datetime.strptime(date_obs, "%Y-%m-%d")
+    return day + datetime.timedelta(hours=start_utc_h, seconds=elapsed_s)
+
+
+def local_sidereal_time_h(utc: datetime.datetime, longitude_deg: float = KECK_LONGITUDE_DEG) -> float:
+    """Local mean sidereal time (h) at ``utc`` (astropy, IAU 2006; UT1 taken as UTC)."""
+    import astropy.units as u
+    from astropy.time import Time
+
+    return float(Time(utc, scale="utc").sidereal_time("mean", longitude=longitude_deg * u.deg,
+                                                       model="IAU2006").hour)
 
 
 def rotation_rate_at_transit_deg_per_h(dec_deg: float, latitude_deg: float = KECK_LATITUDE_DEG) -> float:

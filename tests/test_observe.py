@@ -247,19 +247,20 @@ def _annulus_stats(frames, obs, lo_lod=2.0, hi_lod=6.0):
 def test_segmented_frames_have_the_statistics_of_the_exact_mode(tmp_path):
     """2 s frames (10 x 0.2 s coadds) of the tiny system at 2-6 lambda/D: simulated exactly
     (2000 AO frames each) and as 10 segments of 20 frames 0.2 s apart (200 AO frames and 10
-    burn-ins each). The mean halo agrees within 10 % (measured 0.1 %). The frame-to-frame
-    variance per pixel within 15 % (measured +13 %: an exact 2 s frame averages ~13 speckle
-    realisations, the speckles decorrelating in ~0.15 s here; the 10 segments are 10 of them;
-    24 frames sample the variance to ~5 %). One contiguous segment of 200 frames, the old way
-    at the same cost, averages 1-2: its variance is 2.5x the exact mode's (asserted > 1.5x), so
-    the test tells the two apart."""
-    exact, obs = _integrator_frames(tmp_path / "exact", 24, ao_seconds_per_frame=2.0, segments_per_frame=1)
-    seg, _ = _integrator_frames(tmp_path / "seg", 24, ao_seconds_per_frame=0.2, segments_per_frame=10,
+    burn-ins each). The mean halo agrees within 10 % (measured 0.1 %) and the frame-to-frame
+    variance per pixel within 10 % (measured -1.6 % +- 4.8 %, the error a jackknife over four
+    blocks of the 72 frames; 24 frames gave -0.5 % +- 17 %, too few to test 10 %). An exact
+    2 s frame averages ~13 speckle realisations (they decorrelate in ~0.15 s here), the 10
+    segments 10, which 72 frames cannot tell apart. One contiguous segment of 200 frames, the old
+    way at the same cost, averages 1-2: its variance is 2.5x the exact mode's (asserted > 1.5x,
+    on 24 frames), so the test tells the two apart."""
+    exact, obs = _integrator_frames(tmp_path / "exact", 72, ao_seconds_per_frame=2.0, segments_per_frame=1)
+    seg, _ = _integrator_frames(tmp_path / "seg", 72, ao_seconds_per_frame=0.2, segments_per_frame=10,
                                 burn_in_frames=10)
     one, _ = _integrator_frames(tmp_path / "one", 24, ao_seconds_per_frame=0.2, segments_per_frame=1)
     var_exact, halo_exact = _annulus_stats(exact, obs)
     var_seg, halo_seg = _annulus_stats(seg, obs)
     var_one, _ = _annulus_stats(one, obs)
     assert halo_seg / halo_exact == pytest.approx(1.0, abs=0.10)
-    assert var_seg / var_exact == pytest.approx(1.0, abs=0.15)
+    assert var_seg / var_exact == pytest.approx(1.0, abs=0.10)
     assert var_one / var_exact > 1.5

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+import datetime
+
+from pydantic import Field, field_validator, model_validator
 
 from .base import Section
 
@@ -35,6 +37,15 @@ class ObservationConfig(Section):
     date_obs: str = Field("2021-07-28", min_length=8, description="DATE-OBS of the first frame (UT date; "
                           "choice: the night of the paper's July 27 data, HST).")
     start_utc_h: float = Field(8.0, ge=0, lt=24, description="UT hour of the first frame (choice).")
+
+    @field_validator("date_obs")
+    @classmethod
+    def _iso_date(cls, value: str) -> str:
+        try:
+            datetime.datetime.strptime(value, "%Y-%m-%d")
+        except ValueError:
+            raise ValueError(f"{value!r} is not a UT date YYYY-MM-DD") from None
+        return value
 
 
 #: NIRC2 timing (Keck, "NIRC2 Readout Efficiency", 2007, from A. Bouchez's 2005 measurements):
