@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import pyklip.instruments.NIRC2 as pyklip_nirc2
 from astropy.io import fits
 
 from conftest import tiny_dict
@@ -11,8 +12,6 @@ from e2e import sky
 from e2e.config import config_from_dict
 from e2e.nirc2_raw import _hms, sampling, write_raw
 from e2e.observe import observe
-
-pyklip_nirc2 = pytest.importorskip("pyklip.instruments.NIRC2")
 
 SEPARATION_LOD, POSITION_ANGLE_DEG = 6.0, 30.0
 
@@ -68,9 +67,9 @@ def test_sampling_modes_and_clock_strings():
 def test_pyklip_reads_our_angles_centre_and_band(raw_sequence):
     """pyKLIP's position angle (its own mean over each exposure, from PARANG at the start, HA,
     SAMPMODE and NAXIS1) equals angles.fits (the mid-exposure angle) within 0.05 deg. Its mean
-    starts 1 s late (its sampling), 0.02 deg at this 80 deg/h; a PARANG at mid-exposure would be
-    0.3 deg off. The target passes north of the zenith: pyKLIP wraps at +-180 deg, angles.fits
-    does not."""
+    starts 1 s late (its sampling), 0.02 deg at this 80 deg/h; a PARANG at mid-exposure is
+    0.64 deg off (tried). The target passes north of the zenith: pyKLIP wraps at +-180 deg,
+    angles.fits does not."""
     out, cfg, paths = raw_sequence
     n = cfg.science.subarray_px
     data = pyklip_nirc2.NIRC2Data(_integrator_files(paths), find_star=False, guess_star=[n // 2, n // 2])
