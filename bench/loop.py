@@ -36,7 +36,7 @@ import hcipy  # noqa: E402
 
 from e2e.config import load_config  # noqa: E402
 from e2e.rng import rng_for  # noqa: E402
-from e2e.simulate import make_loop  # noqa: E402
+from e2e.simulation import make_loop  # noqa: E402
 from e2e.system import build_system  # noqa: E402
 from e2e.telescope import KECK_DIAMETER_M  # noqa: E402
 from e2e.threads import single_threaded_blas  # noqa: E402

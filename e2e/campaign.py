@@ -1,5 +1,5 @@
 """`pwfc run`: an observing campaign. Each ``[[dataset]]`` (each of its replicas) runs as on
-sky (``e2e.observe``), then the pipelines (``pipelines.report``), as one task on a Dask cluster
+sky (``e2e.observation``), then the pipelines (``pipelines.report``), as one task on a Dask cluster
 (an embedded ``LocalCluster`` by default, or ``--scheduler ADDRESS``); then the campaign's
 tables and figures are built from the datasets' files (``pipelines.campaign``).
 
@@ -109,7 +109,7 @@ def run_dataset(config: dict, name: str, out_dir: str) -> dict:
     from pipelines.report import build_report
 
     from .config import Config
-    from .observe import observe
+    from .observation import observe
 
     cfg = Config.model_validate(config)
     out = Path(out_dir)

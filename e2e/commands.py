@@ -90,7 +90,7 @@ def cmd_validate(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    from .simulate import simulate
+    from .api import simulate
 
     cfg = load_system(args)
     seconds = cfg.loop.seconds if args.seconds is None else args.seconds
@@ -99,7 +99,7 @@ def cmd_simulate(args) -> int:
     check_out_dir(args.out)  # before the run, so a bad --out does not waste it
     n_frames = int(round(seconds * cfg.wfs.frame_rate_hz))
     with progress_bar(n_frames, "simulate") as bar:
-        result = simulate(cfg, seconds, progress=bar.update, with_predictor=args.predictor)
+        result = simulate(cfg, seconds, predictor=args.predictor, progress=bar.update)
     out = prepare_out_dir(args.out)
     result.telemetry.write(out / "telemetry.fits")
     atomic_write_json(out / "summary.json", result.summary)
@@ -120,16 +120,13 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_observe(args) -> int:
-    from .observe import observe, total_ao_frames
+    from .api import observe
+    from .observation import total_ao_frames
 
     cfg = load_system(args)
     out = prepare_out_dir(args.out)
     with progress_bar(total_ao_frames(cfg), "observe") as bar:
-        s = observe(cfg, out, progress=bar.update)
-    if args.raw:
-        from .nirc2_raw import write_raw
-
-        write_raw(out, cfg)
+        s = observe(cfg, out, raw=args.raw, progress=bar.update)
     r = s["ratios"]
     print(f"{s['n_frames']['integrator']} + {s['n_frames']['predictor']} frames in {s['band']} "
           f"({s['rotation_deg']['integrator']:.1f} + {s['rotation_deg']['predictor']:.1f} deg of rotation) in "
@@ -144,7 +141,7 @@ class CampaignBars:
     progress files the tasks write; ``tasks`` is ``[(name, config)]``."""
 
     def __init__(self, tasks):
-        from .observe import total_ao_frames
+        from .observation import total_ao_frames
 
         self.overall = progress_bar(len(tasks), "campaign", position=0)
         self.overall.unit = "run"

@@ -76,14 +76,42 @@ def build_report(directory: str | Path, out: str | Path | None = None, **overrid
 # contrast part
 
 
-def _contrast(root: Path, out: Path, figdir: Path, psf: np.ndarray,
-              settings: process.ContrastSettings) -> process.PairResult:
+def contrast_gain(directory: str | Path, **overrides) -> process.PairResult:
+    """Contrast curves of both halves of an observed dataset, the gain and its intervals.
+
+    Parameters
+    ----------
+    directory : str or Path
+        A dataset written by ``pwfc observe`` (docs/FORMATS.md).
+    **overrides
+        :class:`~pipelines.process.ContrastSettings` fields (``nbranch``, ``fc_snr``, ...).
+
+    Returns
+    -------
+    PairResult
+        ``.gain`` per separation (``.integrator.sep_px``), ``.gain_3lod_estimate`` and
+        ``.log_gain_range`` (mean ln gain over 3-7 lambda/D), each an
+        :class:`~pipelines.uncertainty.Estimate` of ln gain (``.interval(0.68)``), the curves.
+    """
+    root = Path(directory)
+    if not root.is_dir():
+        raise PipelineInputError(f"The dataset directory {root} does not exist.")
+    psf = io.read_psf(root / "psf.fits")
+    return _pair(root, psf, settings_from_summary(io.read_summary(root / "summary.json"), psf, **overrides))
+
+
+def _pair(root: Path, psf: np.ndarray, settings: process.ContrastSettings) -> process.PairResult:
     cubes = {h: io.read_cube(root / h / "cube.fits") for h in HALVES}
     angles = {h: io.read_angles(root / h / "angles.fits") for h in HALVES}
     trans_path = root / "transmission.fits"
     trans = io.read_transmission(trans_path) if trans_path.is_file() else None
-    pair = process.process_pair(cubes["integrator"], angles["integrator"], cubes["predictor"],
+    return process.process_pair(cubes["integrator"], angles["integrator"], cubes["predictor"],
                                 angles["predictor"], psf, settings, transmission=trans)
+
+
+def _contrast(root: Path, out: Path, figdir: Path, psf: np.ndarray,
+              settings: process.ContrastSettings) -> process.PairResult:
+    pair = _pair(root, psf, settings)
     io.write_csv(out / "contrast.csv", process.pair_columns(pair))
     for half, curve in zip(HALVES, (pair.integrator, pair.predictor)):
         io.write_fits(out / f"final_frame_{half}.fits", curve.final_frame,

@@ -31,6 +31,22 @@ def tiny_dict(**sections) -> dict:
     return out
 
 
+def tiny_observation(**extra):
+    """The tiny config of a ``pwfc observe`` dataset (a 2nd-order EOF predictor, 3 frames per
+    half of 0.05 s of AO), sections updated by ``extra``."""
+    from e2e.config import config_from_dict
+
+    sections = dict(
+        predictor={"kind": "eof", "order": 2, "training_frames": 200, "gain": 0.3, "num_modes": 30,
+                   "ho_gain": 0.0},
+        observation={"frames_per_controller": 3, "drop_frames": 1},
+        science={"subarray_px": 128, "ao_seconds_per_frame": 0.05, "snapshot_every": 10},
+        target={"dec_deg": 25.0, "hour_angle_start_h": -0.05})
+    for k, v in extra.items():
+        sections[k] = {**sections.get(k, {}), **v}
+    return config_from_dict(tiny_dict(**sections))
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _private_cache(tmp_path_factory):
     mp = pytest.MonkeyPatch()

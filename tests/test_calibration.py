@@ -7,7 +7,7 @@ from conftest import tiny_dict
 from e2e.calibration import cache_dir, fourier_gain_operator
 from e2e.config import config_from_dict
 from e2e.dm import controlled_actuators
-from e2e.simulate import simulate
+from e2e.simulation import simulate
 from e2e.system import build_system
 
 

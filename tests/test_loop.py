@@ -7,7 +7,7 @@ from conftest import tiny_dict
 from e2e.config import config_from_dict
 from e2e.control import integrator_rejection
 from e2e.errors import LoopDivergedError
-from e2e.simulate import make_loop, simulate
+from e2e.simulation import make_loop, simulate
 from e2e.system import build_system
 
 

@@ -7,11 +7,10 @@ import pytest
 import pyklip.instruments.NIRC2 as pyklip_nirc2
 from astropy.io import fits
 
-from conftest import tiny_dict
+import e2e
+from conftest import tiny_observation
 from e2e import sky
-from e2e.config import config_from_dict
-from e2e.nirc2_raw import _hms, sampling, write_raw
-from e2e.observe import observe
+from e2e.nirc2_raw import _hms, sampling
 
 SEPARATION_LOD, POSITION_ANGLE_DEG = 6.0, 30.0
 
@@ -21,16 +20,15 @@ def raw_sequence(tmp_path_factory):
     """A tiny sequence: 12 frames of 3 x 20 s per controller (61 s apart, 15 deg of rotation),
     a companion at 6 lambda/D, 1e-2, PA 30 deg, and NIRC2 reading only the simulated 128 px."""
     out = tmp_path_factory.mktemp("raw")
-    cfg = config_from_dict(tiny_dict(
-        predictor={"kind": "eof", "order": 2, "training_frames": 200, "gain": 0.3, "num_modes": 30, "ho_gain": 0.0},
+    cfg = tiny_observation(
         observation={"frames_per_controller": 12, "drop_frames": 0, "date_obs": "2021-07-28", "start_utc_h": 23.9975},
         science={"subarray_px": 128, "readout_px": 128, "itime_s": 20.0, "coadds": 3,
                  "ao_seconds_per_frame": 0.02, "snapshot_every": 5, "segments_per_frame": 2, "burn_in_frames": 2},
         target={"dec_deg": 30.0, "hour_angle_start_h": -0.05, "mag_science": 5.0,
                 "companions": [{"separation_lod": SEPARATION_LOD, "position_angle_deg": POSITION_ANGLE_DEG,
-                                "contrast": 1e-2}]}))
-    observe(cfg, out)
-    return out, cfg, write_raw(out, cfg)
+                                "contrast": 1e-2}]})
+    e2e.observe(cfg, out, raw=True)  # the Python API, as `pwfc observe --raw`
+    return out, cfg, sorted((out / "raw").glob("n*.fits"))
 
 
 def _integrator_files(paths):
@@ -40,6 +38,8 @@ def _integrator_files(paths):
 def test_raw_files_are_keyed_as_nirc2_writes_them(raw_sequence):
     out, cfg, paths = raw_sequence
     assert [p.name for p in paths[:2]] == ["n0001.fits", "n0002.fits"] and len(paths) == 24
+    listed = (out / "raw" / "frames.csv").read_text().splitlines()
+    assert listed[1].startswith("n0001.fits,integrator,") and listed[13].startswith("n0013.fits,predictor,")
     h0, h1 = fits.getheader(paths[0]), fits.getheader(paths[1])
     for key in ("SLITNAME", "PMSNAME", "CURRINST", "SAMPMODE", "MULTISAM", "TELESCOP", "RA", "DEC", "RAOFF",
                 "DECOFF", "EXPSTART", "EXPSTOP", "UTC", "ROTPOSN", "ROTPPOSN", "INSTANGL", "PARANG", "PARANTEL"):

@@ -5,24 +5,12 @@ import numpy as np
 import pytest
 from astropy.io import fits
 
-from conftest import tiny_dict
+from conftest import tiny_dict, tiny_observation
 from e2e.config import ConfigError, config_from_dict
-from e2e.observe import observe
+from e2e.observation import observe
 
 NIRC2_KEYS = ("TARGNAME", "FILTER", "CAMNAME", "ITIME", "COADDS", "PARANG", "ROTPOSN", "INSTANGL", "EL", "AZ",
               "DATE-OBS", "PIXSCALE")
-
-
-def tiny_observation(**extra):
-    sections = dict(
-        predictor={"kind": "eof", "order": 2, "training_frames": 200, "gain": 0.3, "num_modes": 30,
-                   "ho_gain": 0.0},
-        observation={"frames_per_controller": 3, "drop_frames": 1},
-        science={"subarray_px": 128, "ao_seconds_per_frame": 0.05, "snapshot_every": 10},
-        target={"dec_deg": 25.0, "hour_angle_start_h": -0.05})
-    for k, v in extra.items():
-        sections[k] = {**sections.get(k, {}), **v}
-    return config_from_dict(tiny_dict(**sections))
 
 
 @pytest.fixture(scope="module")
@@ -151,7 +139,7 @@ def test_the_reference_slopes_encode_the_controlled_part_of_the_ncpa(ho_gain):
     projection), and it leaves less NCPA in the science path than there was (measured: of 49.5 nm,
     30.6 nm stay with the 300 modes of HO gain 0.4, 37.7 nm with the 64 LO modes of HO gain 0;
     the power-law NCPA has power beyond the DM's reach)."""
-    from e2e.observe import reference_opd
+    from e2e.observation import reference_opd
     from e2e.rng import rng_for
     from e2e.science import ScienceCamera
     from e2e.system import build_system
@@ -171,7 +159,7 @@ def test_the_reference_slopes_encode_the_controlled_part_of_the_ncpa(ho_gain):
 def _science_frames(obs, n_frames):
     """The next ``n_frames`` integrator science frames of an Observation, as written, and their
     parallactic angles."""
-    from e2e.observe import Half
+    from e2e.observation import Half
     from e2e.telemetry import Telemetry
 
     frames, angles = [], []
@@ -191,7 +179,7 @@ def test_a_fork_holds_every_random_state_of_the_sky(tmp_path):
     """The paired protocol forks the state after training: the frame made from the fork must be
     the frame made without it, bit for bit (turbulence, loop, WFS photon noise, quasi-statics,
     detector noise, sky clock); the frame after it differs (the sky moves on)."""
-    from e2e.observe import Observation
+    from e2e.observation import Observation
 
     cfg = tiny_observation(observation={"protocol": "paired"})
     obs = Observation(cfg, tmp_path)
@@ -227,7 +215,7 @@ def test_paired_halves_see_the_same_sky(paired):
 
 def _integrator_frames(tmp_path, n_frames, **science):
     """``n_frames`` integrator science frames of a tiny coronagraphic system, as written."""
-    from e2e.observe import Observation
+    from e2e.observation import Observation
 
     cfg = tiny_observation(science={"itime_s": 0.2, "coadds": 10, "readout_px": 16, "subarray_px": 64,
                                     "snapshot_every": 10, **science},

@@ -8,7 +8,7 @@ from e2e.control import LeakyIntegrator
 from e2e.control.eof import EOFPredictor
 from e2e.control.predictive import PredictiveController
 from e2e.control.regressors import targets
-from e2e.simulate import make_loop, simulate
+from e2e.simulation import make_loop, simulate
 from e2e.system import build_system
 
 

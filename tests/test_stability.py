@@ -9,7 +9,7 @@ from conftest import tiny_dict
 from e2e.calibration import fourier_gain_operator
 from e2e.config import config_from_dict, load_config
 from e2e.config.campaign import load_campaign
-from e2e.simulate import make_loop
+from e2e.simulation import make_loop
 from e2e.stability import loop_matrix, loop_spectral_radius, zonal_interaction_matrix
 from e2e.system import build_system
 
@@ -126,7 +126,7 @@ def test_ho_gain_0_keeps_a_flat_dm_rms_for_3_s():
     fluctuations): their ratio over the last second is that of the second after the loop closed
     within 10 % (measured 3 %). The issue measured the Fourier step filter with HO gain 0
     creeping from 2.1 V to 3.2 V in 1.5 s."""
-    from e2e.simulate import simulate
+    from e2e.simulation import simulate
 
     ratio = {}
     for ho in (0.0, 0.4):

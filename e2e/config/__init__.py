@@ -120,11 +120,13 @@ def config_warnings(cfg: Config) -> list[str]:
     return out
 
 
-def config_from_dict(data: dict, source: str = "", overrides: list[str] | tuple[str, ...] = ()) -> Config:
-    """Validate a config given as a dict (e.g. read from TOML), after applying overrides."""
-    return validate_model(Config, apply_overrides(data, overrides), source)
+def config_from_dict(data: dict, source: str = "", overrides: list[str] | tuple[str, ...] = (),
+                     settings: dict | None = None) -> Config:
+    """Validate a config given as a dict (e.g. read from TOML), after applying overrides
+    (``--set`` texts) and settings (``{"section.key": value}``)."""
+    return validate_model(Config, apply_overrides(data, overrides, settings), source)
 
 
-def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = (), settings: dict | None = None) -> Config:
     """Read, override and validate the TOML config at ``path``."""
-    return config_from_dict(read_toml(path), str(path), overrides)
+    return config_from_dict(read_toml(path), str(path), overrides, settings)

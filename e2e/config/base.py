@@ -88,20 +88,22 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.split("."), value
 
 
-def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...]) -> dict:
-    """Return a copy of ``data`` with every ``section.key=value`` override applied."""
+def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...] = (), settings: dict | None = None) -> dict:
+    """Return a copy of ``data`` with every ``section.key=value`` override (text, as ``--set``
+    takes it) and every ``{"section.key": value}`` setting (Python values) applied."""
     import copy
 
     out = copy.deepcopy(data)
-    for text in overrides or ():
-        path, value = parse_override(text)
+    changes = [(*parse_override(text), f"--set {text!r}") for text in overrides or ()]
+    changes += [(key.split("."), value, f"setting {key!r}") for key, value in (settings or {}).items()]
+    for path, value, label in changes:
         node = out
         for part in path[:-1]:
             child = node.get(part)
             if child is None:
                 child = node[part] = {}
             if not isinstance(child, dict):
-                raise ConfigError(f"--set {text!r} is invalid: '{part}' is not a section.")
+                raise ConfigError(f"{label} is invalid: '{part}' is not a section.")
             node = child
         node[path[-1]] = value
     return out

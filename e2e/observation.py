@@ -46,7 +46,7 @@ from .io import StreamingCube, atomic_write_hdul, atomic_write_json
 from .loop import ClosedLoop
 from .rng import rng_for
 from .science import ScienceCamera, segment_schedule, snapshot_times_s
-from .simulate import make_loop, part_ratios, settle_frames, settled, stream_statistics, telemetry_header
+from .simulation import make_loop, part_ratios, settle_frames, settled, stream_statistics, telemetry_header
 from .stability import predictor_loop_radius
 from .system import AOSystem, build_system
 from .telemetry import Telemetry

@@ -1,0 +1,168 @@
+"""The Python API: the functions ``pwfc`` calls, for notebooks and scripts.
+
+>>> import e2e
+>>> cfg = e2e.load_config("configs/keck_pywfs.toml", **{"atmosphere.r0_m": 0.15})
+>>> run = e2e.simulate(cfg, seconds=2.0, predictor=True)
+>>> run.summary["ratios"]["filt_median_ratio"]          # integrator / predictor median CL_filt
+>>> f_hz, psd_nm2_hz = run.psd("CL_FILT", part="integrator")
+>>> summary = e2e.observe(cfg, "runs/one", raw=True)   # NIRC2 cubes (and raw files)
+>>> import pipelines
+>>> pair = pipelines.contrast_gain("runs/one")          # curves, gain and its intervals
+
+Every function checks its input as the CLI does: a bad value raises
+:class:`e2e.config.ConfigError` with one sentence naming it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .config import Config, ConfigError
+from .config import load_config as _load_config
+from .telemetry import Telemetry
+
+#: the vector streams of the telemetry (docs/FORMATS.md)
+STREAMS = ("CL_FILT", "POL", "DM")
+
+
+def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = (), **settings) -> Config:
+    """Read and validate a TOML config, with overrides.
+
+    Parameters
+    ----------
+    path : str or Path
+        The TOML file.
+    overrides : list of str, optional
+        ``"section.key=value"`` strings, exactly as ``--set`` takes them.
+    **settings
+        The same with Python values, keyed by the dotted name:
+        ``load_config(path, **{"atmosphere.r0_m": 0.15, "controller.gain": 0.4})``.
+
+    Returns
+    -------
+    Config
+        The validated config (immutable sections; ``cfg.atmosphere.r0_m`` in m, ...).
+    """
+    return _load_config(path, overrides, settings)
+
+
+@dataclass
+class Run:
+    """A closed-loop run: its telemetry (``telemetry.scalars`` per frame, ``telemetry.vectors``
+    per actuator in volts), its summary (medians in nm, ratios) and the sampling to read them."""
+
+    telemetry: Telemetry
+    summary: dict
+    frame_rate_hz: float
+    volts_to_opd_um: float
+
+    @property
+    def scalars(self) -> dict[str, np.ndarray]:
+        """Per-frame streams (``time_s``, ``cl_filt_nm``, ``residual_nm``, ``strehl_h``, ...)."""
+        return {k: v[:self.telemetry.filled] for k, v in self.telemetry.scalars.items()}
+
+    def part(self, name: str | None) -> np.ndarray:
+        """Frames of one part, ``"integrator"`` or ``"predictor"`` (before / after the swap),
+        after the loop has settled; ``None``: all frames after the settling."""
+        on = self.scalars["predictor_on"].astype(bool)
+        keep = np.ones(len(on), bool) if name is None else (on if name == "predictor" else ~on)
+        if name not in (None, "integrator", "predictor"):
+            raise ConfigError(f"part must be 'integrator', 'predictor' or None, not {name!r}.")
+        keep[:self.summary["settle_frames"]] = False
+        return keep
+
+    def psd(self, stream: str = "CL_FILT", part: str | None = None, nperseg: int = 1024
+            ) -> tuple[np.ndarray, np.ndarray]:
+        """Temporal PSD of a vector stream, mean over actuators.
+
+        Parameters
+        ----------
+        stream : {"CL_FILT", "POL", "DM"}
+            Closed-loop filtered residual, pseudo-open-loop, or DM commands.
+        part : {"integrator", "predictor", None}
+            Frames before or after the swap (settled), or all settled frames.
+        nperseg : int
+            Welch segment length (frames); at most the number of frames.
+
+        Returns
+        -------
+        frequency_hz, psd_nm2_per_hz : ndarray
+            One-sided Welch PSD of the OPD (nm^2/Hz); its integral is the mean square per
+            actuator.
+        """
+        from pipelines.telemetry import vector_psd_nm
+
+        if stream not in STREAMS:
+            raise ConfigError(f"stream must be one of {', '.join(STREAMS)}, not {stream!r}.")
+        if not self.telemetry.save_vectors:
+            raise ConfigError("the run kept no vector streams (loop.save_vectors = false).")
+        step = self.telemetry.decimation
+        rows = self.part(part)[::step][:len(self.telemetry.vectors[stream])]
+        return vector_psd_nm(self.telemetry.vectors[stream][rows], self.frame_rate_hz, self.volts_to_opd_um,
+                             decimate=step, nperseg=nperseg)
+
+
+def simulate(cfg: Config, seconds: float | None = None, predictor: bool = False,
+             progress: Callable[[int], None] | None = None) -> Run:
+    """Run the closed loop, as ``pwfc simulate``.
+
+    Parameters
+    ----------
+    cfg : Config
+        From :func:`load_config`.
+    seconds : float, optional
+        Simulated time (s); ``cfg.loop.seconds`` by default.
+    predictor : bool
+        Run ``[controller]`` (the integrator) while ``[predictor]`` trains on its POL
+        telemetry, then swap to the predictor (the paper's protocol on sky).
+    progress : callable, optional
+        Called with the number of AO frames done since the last call.
+
+    Returns
+    -------
+    Run
+        Telemetry, summary (with ``integrator``, ``predictor`` and ``ratios`` when
+        ``predictor``), and :meth:`Run.psd`.
+    """
+    from .simulation import simulate as _simulate
+
+    if seconds is not None and not (np.isfinite(seconds) and 0 < seconds <= 3600):
+        raise ConfigError(f"seconds = {seconds} is invalid: it must be a finite number of seconds in (0, 3600].")
+    result = _simulate(cfg, seconds, progress=progress, with_predictor=predictor)
+    return Run(result.telemetry, result.summary, cfg.wfs.frame_rate_hz, cfg.dm.volts_to_opd_um)
+
+
+def observe(cfg: Config, out: str | Path, raw: bool = False,
+            progress: Callable[[int], None] | None = None) -> dict:
+    """Observe one ADI dataset into ``out``, as ``pwfc observe``: the integrator's and the
+    predictor's NIRC2 cubes, angles, telemetry, PSFs (docs/FORMATS.md).
+
+    Parameters
+    ----------
+    cfg : Config
+        With ``[predictor]`` and ``[observation]``.
+    out : str or Path
+        Output folder (created).
+    raw : bool
+        Also write one NIRC2 raw file per frame, ``raw/n0001.fits``... (pyKLIP reads them).
+    progress : callable, optional
+        Called with the number of AO frames done since the last call.
+
+    Returns
+    -------
+    dict
+        The dataset's summary (also ``out/summary.json``).
+    """
+    from .commands import prepare_out_dir
+    from .observation import observe as _observe
+
+    out = prepare_out_dir(out)
+    summary = _observe(cfg, out, progress)
+    if raw:
+        from .nirc2_raw import write_raw
+
+        write_raw(out, cfg)
+    return summary

@@ -1,0 +1,60 @@
+"""The Python API (e2e.load_config, e2e.simulate, e2e.observe, pipelines.contrast_gain): the same
+answers as the CLI's paths, and the same one-sentence errors."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.signal import welch
+
+import e2e
+import pipelines
+from conftest import TINY, tiny_observation
+from e2e.config import ConfigError, config_from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_load_config_takes_dotted_settings_as_set_does():
+    path = ROOT / "configs" / "keck_pywfs.toml"
+    by_setting = e2e.load_config(path, **{"atmosphere.r0_m": 0.15, "controller.gain": 0.4})
+    by_text = e2e.load_config(path, ["atmosphere.r0_m=0.15", "controller.gain=0.4"])
+    assert by_setting == by_text and by_setting.atmosphere.r0_m == 0.15
+    with pytest.raises(ConfigError, match=r"atmosphere.r0_m = nan is invalid"):
+        e2e.load_config(path, **{"atmosphere.r0_m": float("nan")})
+    with pytest.raises(ConfigError, match=r"setting 'seed.x' is invalid: 'seed' is not a section"):
+        e2e.load_config(path, **{"seed.x": 1})
+
+
+@pytest.fixture(scope="module")
+def run():
+    cfg = config_from_dict({**TINY, "predictor": {"kind": "eof", "order": 2, "training_frames": 200,
+                                                  "num_modes": 30}})
+    return e2e.simulate(cfg, seconds=0.6, predictor=True)
+
+
+def test_simulate_returns_telemetry_summary_and_psds(run):
+    """The PSD of CL_FILT is scipy's Welch PSD of the settled integrator frames in nm of OPD
+    (0.6 um/V), the mean over actuators; the parts split the settled frames."""
+    assert run.summary["switch_frame"] is not None and "ratios" in run.summary
+    keep = run.part("integrator")
+    f, psd = run.psd("CL_FILT", part="integrator", nperseg=64)
+    assert f[-1] == pytest.approx(run.frame_rate_hz / 2) and np.all(psd >= 0)
+    nm = run.telemetry.vectors["CL_FILT"][keep] * run.volts_to_opd_um * 1e3
+    _, expected = welch(nm, fs=1000.0, nperseg=64, axis=0)
+    np.testing.assert_allclose(psd, expected.mean(axis=1), rtol=1e-5)
+    assert run.part("predictor").sum() + keep.sum() + run.summary["settle_frames"] == len(run.scalars["time_s"])
+    with pytest.raises(ConfigError, match="stream must be one of"):
+        run.psd("WFS")
+    with pytest.raises(ConfigError, match="seconds = nan is invalid"):
+        e2e.simulate(config_from_dict(TINY), seconds=float("nan"))
+
+
+def test_contrast_gain_of_a_dataset_is_the_report_s(tmp_path):
+    out = tmp_path / "obs"
+    e2e.observe(tiny_observation(), out)
+    settings = {"nbranch": 1, "fc_iterations": 1}
+    pair = pipelines.contrast_gain(out, **settings)
+    report = pipelines.build_report(out, tmp_path / "report", **settings)
+    assert pair.gain_3lod == pytest.approx(report["contrast_gain_3lod"], rel=1e-12, nan_ok=True)
+    lo, hi = pair.gain_3lod_estimate.interval(0.68)  # ln gain
+    assert np.exp(lo) < pair.gain_3lod < np.exp(hi)
