@@ -8,6 +8,7 @@
 >>> summary = e2e.observe(cfg, "runs/one", raw=True)   # NIRC2 cubes (and raw files)
 >>> import pipelines
 >>> pair = pipelines.contrast_gain("runs/one")          # curves, gain and its intervals
+>>> manifest = e2e.run_campaign("configs/quickstart.toml", "runs/quickstart", workers=1)
 
 Every function checks its input as the CLI does: a bad value raises
 :class:`e2e.config.ConfigError` with one sentence naming it.
@@ -166,3 +167,33 @@ def observe(cfg: Config, out: str | Path, raw: bool = False,
 
         write_raw(out, cfg)
     return summary
+
+
+def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, resume: bool = False,
+                 overrides: list[str] | tuple[str, ...] = (), **settings) -> dict:
+    """Run an observing campaign, as ``pwfc run``: every ``[[dataset]]`` (and replica) as a
+    Dask task, then ``summary.csv``, each dataset's ``contrast.csv`` and the figures.
+
+    Parameters
+    ----------
+    path : str or Path
+        A campaign TOML file (with ``[[dataset]]`` entries).
+    out : str or Path
+        Output folder (docs/FORMATS.md, "A campaign").
+    workers : int, optional
+        Local Dask worker processes (default: the cores).
+    resume : bool
+        Keep the runs a previous, interrupted call completed.
+    overrides, **settings
+        As :func:`load_config`, applied to the shared system.
+
+    Returns
+    -------
+    dict
+        The manifest: ``manifest["datasets"][task]["status"]`` per run.
+    """
+    from .campaign import run_campaign as _run_campaign
+    from .config.campaign import load_campaign
+
+    campaign = load_campaign(path, overrides, settings)
+    return _run_campaign(campaign, Path(out), workers=workers, resume=resume)

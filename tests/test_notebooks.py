@@ -20,3 +20,27 @@ def test_notebook_runs(path, monkeypatch):
 
 def test_there_are_the_two_notebooks():
     assert {p.name for p in NOTEBOOKS} >= {"explore_loop.ipynb", "tiny_campaign.ipynb"}
+
+
+#: what a notebook may import from the project: the API packages and documented helpers
+PUBLIC = {"e2e", "pipelines", "pipelines.io", "e2e.control"}
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_notebooks_use_the_public_api(path):
+    """No wiring in the notebooks (make_loop, build_system, listeners, set_controller): they
+    import only e2e, pipelines and documented helpers."""
+    import ast
+
+    nb = nbformat.read(path, as_version=4)
+    source = "\n".join(c.source for c in nb.cells if c.cell_type == "code")
+    imported = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            imported |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            imported |= {node.module} | ({f"{node.module}.{a.name}" for a in node.names} & PUBLIC)
+    ours = {m for m in imported if m.split(".")[0] in ("e2e", "pipelines")}
+    assert ours <= PUBLIC | {"pipelines"}, ours - PUBLIC
+    for wiring in ("make_loop", "build_system", "listeners", "set_controller", "command_matrix"):
+        assert wiring not in source, wiring

@@ -116,14 +116,15 @@ def _dataset(base_dict: dict, base: Config, spec, index: int, source: str, seen:
     return Dataset(name, index, config_from_dict(merged, where), replicas)
 
 
-def load_campaign(path, overrides: list[str] | tuple[str, ...] = ()) -> Campaign:
-    """Read and validate a campaign TOML file; ``overrides`` apply to the shared system."""
+def load_campaign(path, overrides: list[str] | tuple[str, ...] = (), settings: dict | None = None) -> Campaign:
+    """Read and validate a campaign TOML file; ``overrides`` (``--set`` texts) and ``settings``
+    (``{"section.key": value}``) apply to the shared system."""
     data = read_toml(path)
     specs = data.pop("dataset", None)
     source = str(path)
     if not specs or not isinstance(specs, list):
         raise ConfigError(f"{source}: a campaign needs at least one [[dataset]] entry.")
-    base_dict = apply_overrides(data, overrides)
+    base_dict = apply_overrides(data, overrides, settings)
     base = config_from_dict(base_dict, source)
     seen: set = set()
     datasets = tuple(_dataset(base_dict, base, spec, i, source, seen) for i, spec in enumerate(specs))
