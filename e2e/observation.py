@@ -152,7 +152,8 @@ class Observation:
         obs = self.cfg.observation
         return sky.utc_at(obs.date_obs, obs.start_utc_h, t_s).isoformat(timespec="milliseconds")
 
-    def _run_ao(self, n: int, telemetry: Telemetry | None, on_frame=None) -> None:
+    def run_ao(self, n: int, telemetry: Telemetry | None, on_frame=None) -> None:
+        """``n`` AO frames (into ``telemetry`` if given), no science frame, no sky time."""
         self.loop.run(n, telemetry, on_frame=on_frame, progress=self.progress)
 
     # -- frames -------------------------------------------------------------------------------
@@ -193,7 +194,7 @@ class Observation:
         if gap > burn_in:
             self.loop.jump(gap - burn_in)
             self.jumps += 1
-        self._run_ao(target_k - self.loop.k, None)
+        self.run_ao(target_k - self.loop.k, None)
 
     def _segment(self, acc, angles: list, half: Half | None, first: bool) -> None:
         """One AO segment: ``seg_frames`` frames with a snapshot every ``snapshot_every``."""
@@ -209,7 +210,7 @@ class Observation:
                         and len(self.psf_samples) < 8:
                     self.psf_samples.append(loop.residual_opd_m.copy())
 
-        self._run_ao(self.seg_frames, half.telemetry if half is not None else None, on_frame)
+        self.run_ao(self.seg_frames, half.telemetry if half is not None else None, on_frame)
         while count["snap"] < len(angles):  # a segment shorter than snapshot_every frames
             acc.add(self.camera.snapshot(self.loop.residual_opd_m, angles[count["snap"]]))
             count["snap"] += 1
@@ -264,30 +265,30 @@ class Observation:
     def _run_sequential(self, halves: dict) -> None:
         """As on sky: the integrator's frames (after the loop has settled), training, the swap,
         the predictor's frames."""
-        self._run_ao(self.settle_frames, None)
+        self.run_ao(self.settle_frames, None)
         integ = halves["integrator"] = self._new_half("integrator")
         for _ in range(integ.n_frames):
             self.science_frame(integ)
         self._finish_half(integ)
-        self._train()
+        self.train()
         self._swap()
         self._predictor_frames(halves)
 
     def _run_paired(self, halves: dict) -> None:
         """Train, fork the state, both controllers on the same stretch of sky."""
-        self._train()
-        fork = self._fork()
+        self.train()
+        fork = self.fork()
         for _ in range(self.cfg.observation.drop_frames):  # the same stretch as the predictor's swap
             self.science_frame(None)
         integ = halves["integrator"] = self._new_half("integrator")
         for _ in range(integ.n_frames):
             self.science_frame(integ)
         self._finish_half(integ)
-        self._restore(fork)
+        self.restore(fork)
         self._swap()
         self._predictor_frames(halves)
 
-    def _train(self) -> None:
+    def train(self) -> None:
         """The integrator runs (AO only, no sky time) until the predictor, listening to its POL
         telemetry from now on, is trained: one contiguous stretch of turbulence (the science
         segments are not, their jumps would corrupt the regressors), standing for the telemetry
@@ -295,7 +296,7 @@ class Observation:
         if self.predictor not in self.loop.listeners:
             self.loop.listeners.append(self.predictor)
         while not self.predictor.predictor_on:
-            self._run_ao(self.n_ao, None)
+            self.run_ao(self.n_ao, None)
             self.training_frames_run += self.n_ao
 
     def _swap(self) -> None:
@@ -316,11 +317,14 @@ class Observation:
     # the state that evolves with the sky, copied at a fork (the system, read only, is shared)
     _FORKED = ("loop", "predictor", "camera", "detector_rng", "sky_time_s", "_last_pa", "_ao_origin_k", "jumps")
 
-    def _fork(self) -> dict:
+    def fork(self) -> dict:
+        """A copy of the state that evolves with the sky (turbulence, loop, predictor, camera,
+        random streams, sky clock), for :meth:`restore`; the system is shared, read only."""
         shared = (self.system, self.system.grid, self.system.aperture, self.system.calibration)
         return copy.deepcopy({name: getattr(self, name) for name in self._FORKED}, {id(o): o for o in shared})
 
-    def _restore(self, fork: dict) -> None:
+    def restore(self, fork: dict) -> None:
+        """Go back to the state of a :meth:`fork`."""
         for name, value in fork.items():
             setattr(self, name, value)
 

@@ -275,8 +275,9 @@ class PyramidWFS:
         area_m2 = float(np.sum(aperture)) * delta ** 2
         self.photons_per_frame = (H_BAND_PHOTONS_PER_S_M2 * 10 ** (-0.4 * cfg.guide_star_mag_h) * area_m2
                                   * cfg.throughput / cfg.frame_rate_hz)
-        self._field_scale = np.sqrt(self.photons_per_frame / np.sum(self.amplitude ** 2))
-        self._field_amplitude = (self.amplitude * self._field_scale).astype(np.float32)
+        #: pupil field amplitude (sqrt of photons per pixel per frame)
+        self.field_amplitude = (self.amplitude * np.sqrt(self.photons_per_frame / np.sum(self.amplitude ** 2))
+                                ).astype(np.float32)
         self._k = 2 * np.pi / cfg.wavelength_m
         self._define_valid_pixels()
 
@@ -285,7 +286,7 @@ class PyramidWFS:
         """Noise-free detector image (photo-electrons per frame) of the four pupil images, binned
         onto the PyWFS pixels: (2 p, 2 p) with p = pixels_across_pupil, quadrants in the order
         (row, column) = 00, 01, 10, 11."""
-        return self.optics.binned_intensity(self._field_amplitude, np.asarray(opd_m, dtype=np.float32),
+        return self.optics.binned_intensity(self.field_amplitude, np.asarray(opd_m, dtype=np.float32),
                                             self.binning)
 
     def _define_valid_pixels(self) -> None:

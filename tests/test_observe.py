@@ -183,10 +183,10 @@ def test_a_fork_holds_every_random_state_of_the_sky(tmp_path):
 
     cfg = tiny_observation(observation={"protocol": "paired"})
     obs = Observation(cfg, tmp_path)
-    obs._train()
-    fork = obs._fork()
+    obs.train()
+    fork = obs.fork()
     (first, second), (pa, _) = _science_frames(obs, 2)
-    obs._restore(fork)
+    obs.restore(fork)
     (again,), (pa_again,) = _science_frames(obs, 1)
     np.testing.assert_array_equal(again, first)
     assert pa_again == pa
@@ -221,7 +221,7 @@ def _integrator_frames(tmp_path, n_frames, **science):
                                     "snapshot_every": 10, **science},
                            atmosphere={"wind_speed_scale": 1.0})
     obs = Observation(cfg, tmp_path)
-    obs._run_ao(obs.settle_frames, None)
+    obs.run_ao(obs.settle_frames, None)
     return _science_frames(obs, n_frames)[0], obs
 
 

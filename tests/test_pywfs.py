@@ -235,7 +235,7 @@ def test_detector_image_is_the_binned_intensity(rng):
     aperture = np.asarray(keck_aperture(grid))
     wfs = PyramidWFS(WFSConfig(pixels_across_pupil=16), grid, aperture)
     opd = (random_phase(grid, rng, rms_rad=0.5) * WL / (2 * np.pi)).reshape(32, 32)
-    field = (wfs.amplitude * wfs._field_scale * np.exp(2j * np.pi / WL * opd)).astype(np.complex64)
+    field = (wfs.field_amplitude * np.exp(2j * np.pi / WL * opd)).astype(np.complex64)
     full = wfs.optics.intensity(field)
     keep = wfs.optics.keep
     expected = _bin(full[np.ix_(keep, keep)], 2)
