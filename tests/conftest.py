@@ -60,6 +60,11 @@ def rng():
     return np.random.default_rng(12345)
 
 
+def random_walk_series(rng, n_frames, m):
+    """Correlated, non-white test series (V): random walk plus white noise."""
+    return 0.1 * rng.standard_normal((n_frames, m)).cumsum(0) + rng.standard_normal((n_frames, m))
+
+
 def frozen_flow(ij, n_frames, velocity, rng, period=24, kmax=6, noise=0.02):
     """One frozen-flow layer: a smooth periodic random field translating by ``velocity``
     (actuator pitches per frame, sub-pixel) sampled exactly (Fourier series) at the actuators,

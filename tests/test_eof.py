@@ -3,21 +3,11 @@ import numpy as np
 import pytest
 
 from e2e.control import eof, regressors as reg
-from conftest import frozen_flow
+from conftest import frozen_flow, random_walk_series
+from e2e.actuators import controlled_actuators
 
 
 # --------------------------------------------------------------------------- synthetic data
-def circle_grid(n_across: int, radius: float) -> np.ndarray:
-    """Integer grid points of an ``n_across`` square within ``radius`` of its centre."""
-    ij = np.argwhere(np.ones((n_across, n_across), bool))
-    return ij[((ij - (n_across - 1) / 2) ** 2).sum(1) <= radius ** 2]
-
-
-def random_walk_series(rng, n_frames, m):
-    """Correlated, non-white test series (V): random walk plus white noise."""
-    return 0.1 * rng.standard_normal((n_frames, m)).cumsum(0) + rng.standard_normal((n_frames, m))
-
-
 def ar2_process(rng, n_frames, m):
     """Stable vector AR(2) ``w(t) = A1 w(t-1) + A2 w(t-2) + e(t)``, ``e`` unit white noise."""
     q1 = np.linalg.qr(rng.standard_normal((m, m)))[0]
@@ -41,10 +31,6 @@ def rel_err(a, b):
 
 
 # --------------------------------------------------------------------------- regressors
-def test_keck_layout_has_349_actuators():
-    assert len(circle_grid(21, 10.5)) == 349
-
-
 def test_history_vector_is_eq3_order():
     history = np.arange(12.0).reshape(3, 4)  # rows t-2, t-1, t (most recent last)
     np.testing.assert_array_equal(reg.history_vector(history), np.r_[history[2], history[1], history[0]])
@@ -64,7 +50,7 @@ def test_fractional_lag_targets_interpolate():
 
 
 def test_neighbourhoods_and_padding():
-    ij = circle_grid(5, 2.3)
+    ij = controlled_actuators(5, 2.3)
     nb = reg.neighbourhoods(ij, 3)
     assert nb.shape == (len(ij), 9)
     np.testing.assert_array_equal(nb[:, 4], np.arange(len(ij)))  # centre is the actuator itself
@@ -146,7 +132,7 @@ def test_fast_path_equals_direct_solve(order, lag, alpha, fft_length):
 @pytest.mark.parametrize("order, lag, alpha", [(2, 1.5, 0.0), (3, 1.0, 0.05)])
 def test_per_actuator_equals_direct_least_squares(order, lag, alpha):
     rng = np.random.default_rng(4)
-    ij = circle_grid(5, 2.3)
+    ij = controlled_actuators(5, 2.3)
     m = len(ij)
     w = random_walk_series(rng, 1200, m)
     pred = eof.EOFPredictor(order, alpha, lag, spatial_order=3, actuator_ij=ij).fit(w, fft_length=24)
@@ -170,7 +156,7 @@ def test_per_actuator_equals_direct_least_squares(order, lag, alpha):
 
 def test_predict_matches_predict_series():
     rng = np.random.default_rng(5)
-    ij = circle_grid(5, 2.3)
+    ij = controlled_actuators(5, 2.3)
     w = random_walk_series(rng, 400, len(ij))
     for s in (0, 3):
         pred = eof.EOFPredictor(3, 0.1, 1.7, spatial_order=s, actuator_ij=ij).fit(w)
@@ -185,7 +171,7 @@ def test_frozen_flow_prediction_beats_persistence(spatial_order, lag):
     """One frozen layer moving 0.37, 0.21 pitch per frame: the prediction error power is at least
     10 times below the 'no prediction' error (measured about 40 to 70 times below)."""
     rng = np.random.default_rng(3)
-    ij = circle_grid(7, 3.2)
+    ij = controlled_actuators(7, 3.2)
     w = frozen_flow(ij, 2500, (0.37, 0.21), rng)
     train, test = w[:2000], w[2000:]
     pred = eof.EOFPredictor(2, 1e-3, lag, spatial_order=spatial_order, actuator_ij=ij).fit(train)
@@ -236,7 +222,7 @@ def test_bad_data_raise_one_sentence():
     with pytest.raises(ValueError, match="history") as excinfo:
         eof.EOFPredictor(2, 0.1, 1).fit(np.random.default_rng(0).standard_normal((50, 4))).predict(np.zeros((3, 4)))
     with pytest.raises(ValueError, match="actuator_ij lists"):
-        eof.EOFPredictor(2, 0.1, 1, spatial_order=3, actuator_ij=circle_grid(5, 2.3)).fit(np.ones((50, 4)))
+        eof.EOFPredictor(2, 0.1, 1, spatial_order=3, actuator_ij=controlled_actuators(5, 2.3)).fit(np.ones((50, 4)))
 
 
 def test_relative_alpha_follows_the_data_scale(rng):

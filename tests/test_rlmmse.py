@@ -4,16 +4,11 @@ import pytest
 
 from e2e.control import eof, regressors as reg
 from e2e.control.rlmmse import RLMMSEPredictor
-from conftest import frozen_flow
+from conftest import frozen_flow, random_walk_series
+from e2e.actuators import controlled_actuators
 
 
-def circle_grid(n_across: int, radius: float) -> np.ndarray:
-    """Integer grid points of an ``n_across`` square within ``radius`` of its centre."""
-    ij = np.argwhere(np.ones((n_across, n_across), bool))
-    return ij[((ij - (n_across - 1) / 2) ** 2).sum(1) <= radius ** 2]
-
-
-IJ = circle_grid(5, 2.3)  # 21 actuators, the edge ones with padded neighbours
+IJ = controlled_actuators(5, 2.3)  # 21 actuators, the edge ones with padded neighbours
 
 
 def random_walk_series(rng, n_frames, m):
@@ -93,7 +88,7 @@ def test_forgetting_equals_weighted_batch(forgetting, lag):
 def test_forgetting_tracks_a_change():
     """AR(1) coefficient jumps from 0.9 to -0.5: lambda = 0.98 (memory ~50 frames) follows it, lambda = 1 does not."""
     rng = np.random.default_rng(2)
-    ij = circle_grid(3, 1.0)  # 5 actuators
+    ij = controlled_actuators(3, 1.0)  # 5 actuators
     w = np.zeros((4000, len(ij)))
     for t in range(1, len(w)):
         w[t] = (0.9 if t < 2000 else -0.5) * w[t - 1] + rng.standard_normal(len(ij))
@@ -107,7 +102,7 @@ def test_long_run_with_forgetting_stays_finite():
     """lambda = 0.9 over 9000 updates: lambda^-N overflows float64 after ~6700, so the padded
     (never excited) diagonal of C_hh^+ must be held at 1/delta; the filters stay finite and exact."""
     rng = np.random.default_rng(9)
-    ij = circle_grid(3, 1.0)  # plus shape: every actuator has padded neighbours
+    ij = controlled_actuators(3, 1.0)  # plus shape: every actuator has padded neighbours
     w = rng.standard_normal((9000, len(ij)))
     rl = feed(RLMMSEPredictor(1, 3, 1.0, ij, forgetting=0.9, delta=1.0), w)
     assert np.all(np.isfinite(rl.filters)) and np.all(np.isfinite(rl.predict()))
@@ -121,7 +116,7 @@ def test_s1t1_is_the_optimal_scalar_gain(lag):
     """s1t1: a_i = <w_i(t+lag) w_i(t)> / <w_i(t)^2> per actuator (one-tap LMMSE), the optimal
     leaky-integrator gain (see the RLMMSEPredictor notes)."""
     rng = np.random.default_rng(3)
-    ij = circle_grid(5, 2.3)
+    ij = controlled_actuators(5, 2.3)
     phi = np.linspace(-0.6, 0.95, len(ij))  # very different temporal correlation per actuator
     w = np.zeros((3000, len(ij)))
     for t in range(1, len(w)):
@@ -174,7 +169,7 @@ def test_run_series_and_warm_up():
 def test_frozen_flow_prediction_beats_persistence(lag):
     """s3t2 trained online on 2000 frames of one frozen layer: error power at least 10 times below persistence."""
     rng = np.random.default_rng(3)
-    ij = circle_grid(7, 3.2)
+    ij = controlled_actuators(7, 3.2)
     w = frozen_flow(ij, 2500, (0.37, 0.21), rng)
     rl = feed(RLMMSEPredictor(2, 3, lag, ij, delta=1e-3), w[:2000])
     test = w[2000:]
