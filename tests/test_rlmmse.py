@@ -11,10 +11,6 @@ from e2e.actuators import controlled_actuators
 IJ = controlled_actuators(5, 2.3)  # 21 actuators, the edge ones with padded neighbours
 
 
-def random_walk_series(rng, n_frames, m):
-    return 0.1 * rng.standard_normal((n_frames, m)).cumsum(0) + rng.standard_normal((n_frames, m))
-
-
 def batch_solution(w, order, spatial_order, lag, delta, forgetting, ij=IJ, prior=True):
     """Independent batch reference: explicit regressors per training pair, weighted normal equations.
 
