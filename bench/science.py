@@ -68,7 +68,7 @@ def residual(grid, rng, rms_m=150e-9):
 
 
 def leakage(cam, grid):
-    img = cam.to_dn_per_frame(cam.snapshot(np.zeros(grid.size)))
+    img = cam.to_dn_per_frame(cam.forward(np.zeros(grid.size)))
     return float(img.max() / cam.perfect_psf().max())
 
 
@@ -96,8 +96,8 @@ def run(args) -> dict:
     opd = residual(grid, rng)
 
     (ours_ms, ours_min), (hcipy_ms, hcipy_min), (hcipy32_ms, hcipy32_min) = interleaved_ms(
-        [lambda: cam.snapshot(opd), lambda: ref.snapshot(opd), lambda: ref32.snapshot(opd)], args.repeats)
-    a, b, c = cam.snapshot(opd), ref.snapshot(opd), ref32.snapshot(opd)
+        [lambda: cam.forward(opd), lambda: ref.forward(opd), lambda: ref32.forward(opd)], args.repeats)
+    a, b, c = cam.forward(opd), ref.forward(opd), ref32.forward(opd)
 
     with_companion = ScienceCamera.from_config(
         ScienceConfig(), TargetConfig(companions=[CompanionConfig(separation_lod=4.0, contrast=1e-3)]),
@@ -122,10 +122,10 @@ def run(args) -> dict:
         "snapshot_ms_min": round(ours_min, 3),
         "hcipy_snapshot_ms_min": round(hcipy_min, 3),
         "max_abs_diff_over_max": float(np.abs(a - b).max() / b.max()),
-        "snapshot_ms_with_1_companion": round(best_ms(lambda: with_companion.snapshot(opd, 10.0), args.repeats), 3),
-        "snapshot_ms_K": round(best_ms(lambda: k_band.snapshot(opd), args.repeats), 3),
-        "snapshot_ms_5_wavelengths": round(best_ms(lambda: poly.snapshot(opd), max(5, args.repeats // 3)), 3),
-        "snapshot_ms_1024px_pupil160": round(best_ms(lambda: full.snapshot(opd), max(3, args.repeats // 10)), 3),
+        "snapshot_ms_with_1_companion": round(best_ms(lambda: with_companion.forward(opd, 10.0), args.repeats), 3),
+        "snapshot_ms_K": round(best_ms(lambda: k_band.forward(opd), args.repeats), 3),
+        "snapshot_ms_5_wavelengths": round(best_ms(lambda: poly.forward(opd), max(5, args.repeats // 3)), 3),
+        "snapshot_ms_1024px_pupil160": round(best_ms(lambda: full.forward(opd), max(3, args.repeats // 10)), 3),
         "camera_build_s": round(build_s, 3),
         "transmission_curve_s": round(best_ms(cam.transmission_curve, 1) / 1e3, 3),
         "peak_leakage_keck_Lp_lband_2018": leakage(leak_l, grid),

@@ -209,7 +209,7 @@ class Observation:
         def on_frame(loop):
             count["k"] += 1
             if count["k"] % every == 0 and count["snap"] < len(angles):
-                acc.add(self.camera.snapshot(loop.residual_opd_m, angles[count["snap"]]))
+                acc.add(self.camera.forward(loop.residual_opd_m, angles[count["snap"]]))
                 count["snap"] += 1
                 if half is not None and half.name == "integrator" and first and count["snap"] == 1 \
                         and len(self.psf_samples) < 8:
@@ -217,7 +217,7 @@ class Observation:
 
         self._run_ao(self.seg_frames, half.telemetry if half is not None else None, on_frame)
         while count["snap"] < len(angles):  # a segment shorter than snapshot_every frames
-            acc.add(self.camera.snapshot(self.loop.residual_opd_m, angles[count["snap"]]))
+            acc.add(self.camera.forward(self.loop.residual_opd_m, angles[count["snap"]]))
             count["snap"] += 1
 
     def _cutout(self, frame: np.ndarray) -> np.ndarray:

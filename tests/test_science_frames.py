@@ -44,7 +44,7 @@ def test_keck_collecting_area(grid, aperture):
     cam = camera(grid, aperture, band="K", subarray_px=64, **CLEAN)
     # 36 segments of 2.104 m^2 = 75.7, less the 2.6 m obscuration outside the missing central
     # segment (3.2 m^2), the spiders (~0.65 m^2) and the gaps (~0.3 %): ~71.7 m^2
-    assert cam.geometric_area_m2 == pytest.approx(71.7, rel=0.02)
+    assert cam.photometry.geometric_area_m2 == pytest.approx(71.7, rel=0.02)
 
 
 @pytest.mark.parametrize("band", ["K", "Lp"])
@@ -54,9 +54,9 @@ def test_frame_counts_match_magnitude_zero_point_throughput_itime_coadds(grid, a
                coadds=50, throughput=0.4, gain_e_per_dn=4.0, **CLEAN, **DARK_SKY)
     cam = camera(grid, aperture, target=target, **cfg)
     acc = cam.new_accumulator()
-    acc.add(cam.snapshot(np.zeros(grid.size)))
+    acc.add(cam.forward(np.zeros(grid.size)))
     dn = acc.frame(np.random.default_rng(1)).sum()
-    expected = photons_per_s(band, 6.5, cam.geometric_area_m2, 0.4) * 0.2 * 50 / 4.0
+    expected = photons_per_s(band, 6.5, cam.photometry.geometric_area_m2, 0.4) * 0.2 * 50 / 4.0
     # only a deficit is physical (the PSF's wings outside the sub-array: measured 0.5 % in K, 1.1 %
     # in L'); the photon noise on 1e8 DN is 1e-4
     assert 0.98 * expected < dn < 1.001 * expected
@@ -72,7 +72,7 @@ def test_lband_background_matches_the_sky_and_a_grey_body(grid, aperture):
     expected_sky = photons_per_s("Lp", 2.91, stop_area, 0.5) * pixel_arcsec2
     assert sky_only.background_e_per_s == pytest.approx(expected_sky, rel=0.01)
     frame = sky_only.new_accumulator()
-    frame.add(sky_only.snapshot(np.zeros(grid.size)))
+    frame.add(sky_only.forward(np.zeros(grid.size)))
     median = np.median(frame.frame(np.random.default_rng(0)))
     assert median == pytest.approx(expected_sky * 0.3 * 90 / 4.0, rel=0.01)
 
@@ -91,7 +91,7 @@ def test_read_noise_dark_and_photon_noise(grid, aperture):
     quiet = camera(grid, aperture, target=target, band="K", subarray_px=96, read_noise_e=50.0,
                    gain_e_per_dn=4.0, coadds=90, **CLEAN, **DARK_SKY)
     acc = quiet.new_accumulator()
-    acc.add(quiet.snapshot(np.zeros(grid.size)))
+    acc.add(quiet.forward(np.zeros(grid.size)))
     frame = acc.frame(rng)
     assert frame.std() == pytest.approx(50.0 * np.sqrt(90) / 4.0, rel=0.03)  # RN per coadd, summed
     assert abs(frame.mean()) < 3 * 50.0 * np.sqrt(90) / 4.0 / 96
@@ -99,7 +99,7 @@ def test_read_noise_dark_and_photon_noise(grid, aperture):
     dark = camera(grid, aperture, target=target, band="Lp", subarray_px=96, read_noise_e=50.0,
                   gain_e_per_dn=4.0, **CLEAN, **{**DARK_SKY, "dark_e_per_s": 2000.0})
     acc = dark.new_accumulator()
-    acc.add(dark.snapshot(np.zeros(grid.size)))
+    acc.add(dark.forward(np.zeros(grid.size)))
     frame = acc.frame(rng)
     mean_e = 2000.0 * 27.0
     assert frame.mean() == pytest.approx(mean_e / 4.0, rel=0.003)
@@ -110,7 +110,7 @@ def test_dn_is_the_sum_of_the_coadds(grid, aperture):
     common = dict(band="K", coronagraph=False, subarray_px=64, itime_s=0.3, **CLEAN)
     a = camera(grid, aperture, coadds=10, **common)
     b = camera(grid, aperture, coadds=20, **common)
-    img = a.snapshot(np.zeros(grid.size))
+    img = a.forward(np.zeros(grid.size))
     fa, fb = a.new_accumulator(), b.new_accumulator()
     fa.add(img)
     fb.add(img)
@@ -141,7 +141,7 @@ def test_offaxis_and_perfect_psf_are_odd_centred_and_in_frame_units(grid, apertu
     assert np.unravel_index(perfect.argmax(), perfect.shape) == (c, c)
     assert cam.strehl(psf) < 1.0 == cam.strehl(perfect)
     # same flux as the star through the open parts of the stop, in DN per frame (sum of coadds)
-    stop_fraction = cam.stop_area_m2 / cam.geometric_area_m2
+    stop_fraction = cam.photometry.stop_area_m2 / cam.photometry.geometric_area_m2
     full = cam.star_rate_e_per_s * stop_fraction * 27.0 / 4.0
     assert 0.8 * full < perfect.sum() < full
     assert cam.fwhm_px == pytest.approx(1.03 * cam.lambda_over_d_px * 10.95 / 9.3, rel=0.1)
@@ -175,7 +175,7 @@ def test_mean_halo_converges_as_one_over_sqrt_segment_length(grid, aperture):
     halos = []
     for _ in range(512):
         process.advance(1.0)
-        halos.append(cam.snapshot(process.opd().ravel())[ring])
+        halos.append(cam.forward(process.opd().ravel())[ring])
     cumulative = np.cumsum(halos, axis=0)
     lengths = np.array([16, 32, 64, 128, 256])
     diffs = []
@@ -214,8 +214,8 @@ def test_companion_rotates_as_vip_injects_it_and_derotation_puts_it_back(grid, a
     alone = camera(grid, aperture, band="K", subarray_px=64, **CLEAN)
     angles = sky.parallactic_angles_deg(10.0, -0.3, np.array([0.0, 300.0, 600.0, 900.0]))
     assert np.ptp(angles) > 15
-    star = alone.snapshot(np.zeros(grid.size))
-    cube = np.array([with_c.snapshot(np.zeros(grid.size), q) - star for q in angles])
+    star = alone.forward(np.zeros(grid.size))
+    cube = np.array([with_c.forward(np.zeros(grid.size), q) - star for q in angles])
     r_px = sep_lod * with_c.lambda_over_d_px
     theta = sky.companion_theta_deg(pa)
     c = 64 // 2

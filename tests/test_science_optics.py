@@ -44,21 +44,21 @@ def test_vortex_filter_equals_hcipy_multiscale_vortex(grid48):
     field = (rng.standard_normal(grid48.size) + 1j * rng.standard_normal(grid48.size))
     vortex = VortexFilter(grid48, 2, q=1024)
     ref = vortex.reference.forward(hcipy.Wavefront(hcipy.Field(field, grid48), 1.0)).electric_field.shaped
-    ours = vortex(field.reshape(48, 48))
+    ours = vortex.forward(field.reshape(48, 48))
     assert np.abs(ours - ref).max() < 1e-10 * np.abs(ref).max()
 
 
 def test_camera_matches_the_straightforward_hcipy_pipeline(grid48):
     cam = camera(grid48, keck_aperture(grid48), band="K", subarray_px=64, ncpa_rms_nm=80.0)
     opd = power_law_screen(np.random.default_rng(2), 48, 48, 150e-9).ravel()
-    ours, ref = cam.snapshot(opd), HcipyReference(cam).snapshot(opd)
+    ours, ref = cam.forward(opd), HcipyReference(cam).forward(opd)
     assert np.abs(ours - ref).max() < 1e-5 * ref.max()  # complex64 detector transform
 
 
 def test_low_q_vortex_is_accurate_for_charge_2(grid48):
     ap = keck_aperture(grid48)
-    a = camera(grid48, ap, band="K", subarray_px=64, vortex_q=32, **CLEAN).snapshot(np.zeros(grid48.size))
-    b = camera(grid48, ap, band="K", subarray_px=64, vortex_q=1024, **CLEAN).snapshot(np.zeros(grid48.size))
+    a = camera(grid48, ap, band="K", subarray_px=64, vortex_q=32, **CLEAN).forward(np.zeros(grid48.size))
+    b = camera(grid48, ap, band="K", subarray_px=64, vortex_q=1024, **CLEAN).forward(np.zeros(grid48.size))
     assert np.abs(a - b).max() < 1e-4 * b.max()
 
 
@@ -68,8 +68,8 @@ def test_flat_wavefront_on_circular_pupil_is_suppressed_below_1e7():
     cam_stop = ScienceCamera.from_config(ScienceConfig(subarray_px=64, **CLEAN), TargetConfig(), grid,
                                          circular(grid), np.random.default_rng(0),
                                          lyot_stop=circular(grid, 0.95 * KECK_DIAMETER_M))
-    assert cam.lyot_stop_name == "lband_2018" and cam_stop.lyot_stop_name == "custom"
-    coro = cam_stop.to_dn_per_frame(cam_stop.snapshot(np.zeros(grid.size)))
+    assert cam.pupil.lyot_stop_name == "lband_2018" and cam_stop.pupil.lyot_stop_name == "custom"
+    coro = cam_stop.to_dn_per_frame(cam_stop.forward(np.zeros(grid.size)))
     peak_ratio = coro.max() / cam_stop.perfect_psf().max()
     assert peak_ratio < 1e-7  # ideal: 0; measured 2.4e-8 on this 64-px grid, the sampling's (docs/SCIENCE.md)
 
@@ -77,20 +77,20 @@ def test_flat_wavefront_on_circular_pupil_is_suppressed_below_1e7():
 def test_keck_pupil_with_the_lband_stop_leaks_a_finite_amount():
     grid = make_pupil_grid(64)
     cam = camera(grid, keck_aperture(grid), subarray_px=128, **CLEAN)
-    coro = cam.to_dn_per_frame(cam.snapshot(np.zeros(grid.size)))
+    coro = cam.to_dn_per_frame(cam.forward(np.zeros(grid.size)))
     peak_ratio = coro.max() / cam.perfect_psf().max()
     # a regression band (+-20 % around the measured 8.5e-3, the central obscuration's leak,
     # docs/SCIENCE.md), not a derived bound
     assert peak_ratio == pytest.approx(8.5e-3, rel=0.2)
     without_vortex = camera(grid, keck_aperture(grid), subarray_px=128, coronagraph=False,
                             lyot_stop="lband_2018", **CLEAN)
-    assert coro.sum() < 0.1 * without_vortex.to_dn_per_frame(without_vortex.snapshot(np.zeros(grid.size))).sum()
+    assert coro.sum() < 0.1 * without_vortex.to_dn_per_frame(without_vortex.forward(np.zeros(grid.size))).sum()
 
 
 def test_strehl_follows_marechal_for_static_aberrations(grid48):
     cam = camera(grid48, keck_aperture(grid48), band="K", coronagraph=False, subarray_px=64,
                  ncpa_rms_nm=150.0, quasistatic_rms_nm=0.0)
-    mask = cam.aperture > 0.5
+    mask = cam.pupil.aperture > 0.5
     rms = cam.ncpa_opd[mask].std()
     expected = np.exp(-(2 * np.pi * rms / cam.band.wavelength_m) ** 2)
     assert cam.strehl(cam.offaxis_psf()) == pytest.approx(expected, rel=0.05)
@@ -103,7 +103,7 @@ def test_sinusoidal_ripple_puts_speckles_at_f_lambda_over_d(grid48, band):
     cam = camera(grid48, circular(grid48), band=band, coronagraph=False, subarray_px=128, **CLEAN)
     x = grid48.x
     opd = 150e-9 * np.cos(2 * np.pi * cycles * x / KECK_DIAMETER_M)  # speckle >> PSF wings
-    img = cam.snapshot(opd)
+    img = cam.forward(opd)
     n = cam.shape[0]
     row = img[n // 2, n // 2:]
     expected = cycles * cam.lambda_over_d_px
@@ -120,7 +120,7 @@ def test_polychromatic_speckles_spread_radially(grid48):
     def radial_width(n_wavelengths):
         cam = camera(grid48, circular(grid48), band="K", coronagraph=False, subarray_px=96,
                      n_wavelengths=n_wavelengths, **CLEAN)
-        img = cam.snapshot(opd)
+        img = cam.forward(opd)
         n = cam.shape[0]
         centre = 8 * cam.lambda_over_d_px
         xs = np.arange(n) - n // 2
@@ -136,7 +136,7 @@ def test_polychromatic_speckles_spread_radially(grid48):
 
 
 def _halo(cam, opds, r_lod, lo=3.0, hi=7.0):
-    mean = sum(cam.snapshot(o) for o in opds) / len(opds)
+    mean = sum(cam.forward(o) for o in opds) / len(opds)
     return mean, mean[(r_lod > lo) & (r_lod < hi)].mean()
 
 
@@ -174,7 +174,7 @@ def test_servo_lag_residual_gives_a_butterfly_along_the_wind(grid48):
 def test_pointing_offset_moves_the_star_and_jitter_draws_per_snapshot(grid48):
     cam = camera(grid48, circular(grid48), band="K", coronagraph=False, subarray_px=64,
                  pointing_offset_x_mas=30.0, pointing_offset_y_mas=-20.0, **CLEAN)
-    img = cam.snapshot(np.zeros(grid48.size))
+    img = cam.forward(np.zeros(grid48.size))
     n = cam.shape[0]
     yy, xx = np.mgrid[:n, :n] - n // 2
     core = np.hypot(xx - 3, yy + 2) < 5
@@ -182,11 +182,11 @@ def test_pointing_offset_moves_the_star_and_jitter_draws_per_snapshot(grid48):
     assert cx == pytest.approx(30.0 / 9.971, abs=0.05)
     assert cy == pytest.approx(-20.0 / 9.971, abs=0.05)
     still = camera(grid48, keck_aperture(grid48), band="K", subarray_px=64, **CLEAN)
-    assert np.array_equal(still.snapshot(np.zeros(grid48.size)), still.snapshot(np.zeros(grid48.size)))
+    assert np.array_equal(still.forward(np.zeros(grid48.size)), still.forward(np.zeros(grid48.size)))
     shaky = camera(grid48, keck_aperture(grid48), band="K", subarray_px=64, jitter_mas=5.0, **CLEAN)
-    a, b = shaky.snapshot(np.zeros(grid48.size)), shaky.snapshot(np.zeros(grid48.size))
+    a, b = shaky.forward(np.zeros(grid48.size)), shaky.forward(np.zeros(grid48.size))
     assert not np.allclose(a, b)
-    assert a.max() > still.snapshot(np.zeros(grid48.size)).max()  # off-centre star leaks more
+    assert a.max() > still.forward(np.zeros(grid48.size)).max()  # off-centre star leaks more
 
 
 def test_power_law_screen_has_the_configured_expected_rms():
@@ -219,11 +219,11 @@ def test_science_grid_finer_than_the_loop_grid(grid48):
     for pixels, aperture in ((None, keck_aperture(grid48)), (96, None)):
         cam = camera(grid48, aperture, band="K", coronagraph=False, subarray_px=64,
                      pupil_pixels=pixels, **CLEAN)
-        img = cam.snapshot(opd)
+        img = cam.forward(opd)
         n = cam.shape[0]
         yy, xx = np.mgrid[:n, :n] - n // 2
         core = np.hypot(xx - 2.5, yy) < 5
         shifts.append((img * xx)[core].sum() / img[core].sum())
-    assert cam.grid.shape[0] == 96 and cam.geometric_area_m2 == pytest.approx(71.7, rel=0.02)
+    assert cam.grid.shape[0] == 96 and cam.photometry.geometric_area_m2 == pytest.approx(71.7, rel=0.02)
     assert shifts[0] == pytest.approx(25.0 / 9.971, abs=0.05)
     assert shifts[1] == pytest.approx(shifts[0], abs=0.05)
