@@ -1,4 +1,5 @@
-"""Shared fixtures: a private calibration cache, tiny system configs that run in seconds."""
+"""Shared fixtures: a private calibration cache, tiny system configs that run in seconds, small
+science cameras."""
 from __future__ import annotations
 
 import copy
@@ -37,6 +38,34 @@ def _private_cache(tmp_path_factory):
     mp.setenv("PWFC_CACHE", str(tmp_path_factory.mktemp("pwfc-cache")))
     yield
     mp.undo()
+
+
+#: science-path aberrations off (no NCPA, no quasi-statics)
+CLEAN = dict(ncpa_rms_nm=0.0, quasistatic_rms_nm=0.0)
+
+
+def science_camera(grid, aperture, target=None, rng=0, **cfg):
+    """A ScienceCamera of ``ScienceConfig(**cfg)`` on the loop grid ``grid``, seeded ``rng``."""
+    from e2e.config.science import ScienceConfig, TargetConfig
+    from e2e.science import ScienceCamera
+
+    return ScienceCamera.from_config(ScienceConfig(**cfg), target or TargetConfig(), grid, aperture,
+                                     np.random.default_rng(rng))
+
+
+def radius_lod(cam):
+    """Distance from the star (lambda/D) and angle (deg) of every pixel of the camera's frames."""
+    n = cam.shape[0]
+    yy, xx = np.mgrid[:n, :n] - n // 2
+    return np.hypot(xx, yy) / cam.lambda_over_d_px, np.degrees(np.arctan2(yy, xx))
+
+
+@pytest.fixture(scope="session")
+def grid48():
+    """A 48-pixel pupil grid across the Keck primary."""
+    from e2e.telescope import make_pupil_grid
+
+    return make_pupil_grid(48)
 
 
 @pytest.fixture

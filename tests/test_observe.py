@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from astropy.io import fits
 
-from conftest import tiny_dict
+from conftest import radius_lod, tiny_dict
 from e2e.config import ConfigError, config_from_dict
 from e2e.observe import observe
 
@@ -238,8 +238,7 @@ def _integrator_frames(tmp_path, n_frames, **science):
 
 
 def _annulus_stats(frames, obs, lo_lod=2.0, hi_lod=6.0):
-    n = frames.shape[-1]
-    r = np.hypot(*(np.mgrid[:n, :n] - n // 2)) / obs.camera.lambda_over_d_px
+    r, _ = radius_lod(obs.camera)
     ring = (r >= lo_lod) & (r <= hi_lod)
     return frames.var(axis=0, ddof=1)[ring].mean(), frames.mean(axis=0)[ring].mean()
 

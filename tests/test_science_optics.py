@@ -4,26 +4,14 @@ import numpy as np
 import hcipy
 import pytest
 
+from conftest import CLEAN, radius_lod, science_camera as camera
 from e2e.config.science import ScienceConfig, TargetConfig
 from e2e.science import HcipyReference, PowerLawScreen, QuasiStaticAberrations, ScienceCamera, VortexFilter
 from e2e.telescope import KECK_DIAMETER_M, keck_aperture, make_pupil_grid
 
-CLEAN = dict(ncpa_rms_nm=0.0, quasistatic_rms_nm=0.0)
-
 
 def circular(grid, diameter_m=KECK_DIAMETER_M):
     return hcipy.evaluate_supersampled(hcipy.make_circular_aperture(diameter_m), grid, 8)
-
-
-def camera(grid, aperture, rng=0, target=None, **cfg):
-    return ScienceCamera.from_config(ScienceConfig(**cfg), target or TargetConfig(), grid, aperture,
-                                     np.random.default_rng(rng))
-
-
-def radius_lod(cam):
-    n = cam.shape[0]
-    yy, xx = np.mgrid[:n, :n] - n // 2
-    return np.hypot(xx, yy) / cam.lambda_over_d_px, np.degrees(np.arctan2(yy, xx))
 
 
 def power_law_screen(rng, ny, nx, rms_m, index=11 / 3):
@@ -32,11 +20,6 @@ def power_law_screen(rng, ny, nx, rms_m, index=11 / 3):
     amp = np.where(f > 0, f, np.inf) ** (-index / 2)
     screen = np.real(np.fft.ifft2(amp * (rng.standard_normal((ny, nx)) + 1j * rng.standard_normal((ny, nx)))))
     return screen / screen.std() * rms_m
-
-
-@pytest.fixture(scope="module")
-def grid48():
-    return make_pupil_grid(48)
 
 
 def test_vortex_filter_equals_hcipy_multiscale_vortex(grid48):
