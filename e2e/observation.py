@@ -30,23 +30,22 @@ from __future__ import annotations
 import copy
 import logging
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from astropy.io import fits
 
 from pipelines.contrast import starphot
 
-from . import __version__, sky
+from . import __version__, dataset_files, sky
 from .config import Config, ConfigError
 from .control.predictive import make_controller
-from .io import StreamingCube, atomic_write_hdul, atomic_write_json
+from .dataset_files import Half
+from .io import atomic_write_json
 from .loop import ClosedLoop
 from .rng import rng_for
 from .science import ScienceCamera, segment_schedule, snapshot_times_s
-from .simulation import make_loop, part_ratios, settle_frames, settled, stream_statistics, telemetry_header
+from .simulation import make_loop, part_ratios, settle_frames, settled, stream_statistics
 from .stability import predictor_loop_radius
 from .system import AOSystem, build_system
 from .telemetry import Telemetry
@@ -54,22 +53,6 @@ from .telescope import KECK_DIAMETER_M
 from .threads import single_threaded_blas
 
 log = logging.getLogger(__name__)
-
-PYKLIP_OFFSET_DEG = -0.262  # NIRC2 pupil-plane PA offset after 2015 (pyKLIP)
-
-
-@dataclass
-class Half:
-    """The frames of one controller."""
-
-    name: str
-    n_frames: int
-    cube: StreamingCube
-    telemetry: Telemetry
-    angles: list = field(default_factory=list)
-    rows: list = field(default_factory=list)
-    noncoro: list = field(default_factory=list)
-
 
 def reference_opd(cfg: Config, system: AOSystem, camera: ScienceCamera, rcond: float = 1e-3) -> np.ndarray:
     """WFS-path OPD that S_ref encodes (m, full pupil grid): minus the NCPA's projection on the
@@ -130,17 +113,6 @@ class Observation:
         self.predictor_radius = None
 
     # -- helpers ------------------------------------------------------------------------------
-    def _header(self, controller: str) -> dict:
-        cfg, cam = self.cfg, self.camera
-        return {
-            "TARGNAME": cfg.target.name, "FILTER": cam.band.nirc2_filter, "CAMNAME": "narrow",
-            "ITIME": cfg.science.itime_s, "COADDS": cfg.science.coadds, "PIXSCALE": cam.pxscale_arcsec,
-            "BUNIT": "DN", "CONTROLR": controller, "INSTRUME": "NIRC2 (pwfc simulation)",
-            "DATE-OBS": cfg.observation.date_obs, "PWFCVER": __version__,
-            "CORONAGR": bool(cfg.science.coronagraph),
-            "FROZFRAC": cfg.atmosphere.frozen_fraction, "TURBREP": "never",
-        }
-
     def _geometry(self, t_s) -> tuple[float, float, float]:
         """Parallactic angle, elevation and azimuth (deg) at sky time ``t_s`` (an internal source,
         ``field_rotation = false``, stays at its start)."""
@@ -151,6 +123,9 @@ class Observation:
     def _utc(self, t_s: float) -> str:
         obs = self.cfg.observation
         return sky.utc_at(obs.date_obs, obs.start_utc_h, t_s).isoformat(timespec="milliseconds")
+
+    def _open_half(self, name: str) -> Half:
+        return dataset_files.new_half(self.out, name, self.cfg, self.system, self.camera, self.n_ao)
 
     def run_ao(self, n: int, telemetry: Telemetry | None, on_frame=None) -> None:
         """``n`` AO frames (into ``telemetry`` if given), no science frame, no sky time."""
@@ -221,31 +196,6 @@ class Observation:
         h = size // 2
         return frame[c - h:c + h + 1, c - h:c + h + 1] - np.median(frame)
 
-    def _new_half(self, name: str) -> Half:
-        cfg = self.cfg
-        n = cfg.observation.frames_per_controller
-        system = self.system
-        tel = Telemetry(n * self.n_ao, system.dm.num_actuators, cfg.loop.save_vectors, cfg.loop.vector_decimation,
-                        telemetry_header(cfg, system, name if name == "integrator" else cfg.predictor.kind))
-        cube = StreamingCube(self.out / name / "cube.fits", n, self.camera.shape, self._header(name))
-        return Half(name, n, cube, tel)
-
-    def _finish_half(self, half: Half) -> None:
-        pa = np.array(half.angles)
-        cols = [fits.Column(name="PARANG", format="D", unit="deg", array=pa),
-                fits.Column(name="DATE-OBS", format="23A", array=np.array([r[1] for r in half.rows])),
-                fits.Column(name="EL", format="D", unit="deg", array=np.array([r[2] for r in half.rows])),
-                fits.Column(name="AZ", format="D", unit="deg", array=np.array([r[3] for r in half.rows])),
-                fits.Column(name="T_START", format="D", unit="s", array=np.array([r[4] for r in half.rows]))]
-        table = fits.BinTableHDU.from_columns(cols, name="FRAMES")
-        half.cube.close([table])
-        _set_primary_keywords(half.cube.path, pa, half.rows)
-        atomic_write_hdul(self.out / half.name / "angles.fits", fits.HDUList([fits.PrimaryHDU(pa.astype(np.float64))]))
-        half.telemetry.write(self.out / half.name / "telemetry.fits")
-        if half.noncoro:
-            atomic_write_hdul(self.out / half.name / "noncoro.fits",
-                              fits.HDUList([fits.PrimaryHDU(np.array(half.noncoro, dtype=np.float32))]))
-
     # -- the sequence -------------------------------------------------------------------------
     def run(self) -> dict:
         halves = {}
@@ -266,10 +216,10 @@ class Observation:
         """As on sky: the integrator's frames (after the loop has settled), training, the swap,
         the predictor's frames."""
         self.run_ao(self.settle_frames, None)
-        integ = halves["integrator"] = self._new_half("integrator")
+        integ = halves["integrator"] = self._open_half("integrator")
         for _ in range(integ.n_frames):
             self.science_frame(integ)
-        self._finish_half(integ)
+        dataset_files.finish_half(self.out, integ)
         self.train()
         self._swap()
         self._predictor_frames(halves)
@@ -280,10 +230,10 @@ class Observation:
         fork = self.fork()
         for _ in range(self.cfg.observation.drop_frames):  # the same stretch as the predictor's swap
             self.science_frame(None)
-        integ = halves["integrator"] = self._new_half("integrator")
+        integ = halves["integrator"] = self._open_half("integrator")
         for _ in range(integ.n_frames):
             self.science_frame(integ)
-        self._finish_half(integ)
+        dataset_files.finish_half(self.out, integ)
         self.restore(fork)
         self._swap()
         self._predictor_frames(halves)
@@ -309,10 +259,10 @@ class Observation:
     def _predictor_frames(self, halves: dict) -> None:
         for _ in range(self.cfg.observation.drop_frames):
             self.science_frame(None)
-        pred = halves["predictor"] = self._new_half("predictor")
+        pred = halves["predictor"] = self._open_half("predictor")
         for _ in range(pred.n_frames):
             self.science_frame(pred)
-        self._finish_half(pred)
+        dataset_files.finish_half(self.out, pred)
 
     # the state that evolves with the sky, copied at a fork (the system, read only, is shared)
     _FORKED = ("loop", "predictor", "camera", "detector_rng", "sky_time_s", "_last_pa", "_ao_origin_k", "jumps")
@@ -330,13 +280,7 @@ class Observation:
 
     def _write_products(self, halves: dict) -> dict:
         cam = self.camera
-        psf = cam.offaxis_psf(np.array(self.psf_samples) if self.psf_samples else None)
-        perfect = cam.perfect_psf()
-        write = lambda name, data: atomic_write_hdul(self.out / name, fits.HDUList([fits.PrimaryHDU(data)]))
-        write("psf.fits", psf.astype(np.float32))
-        write("psf_perfect.fits", perfect.astype(np.float32))
-        if cam.coronagraph:
-            write("transmission.fits", cam.transmission_curve())
+        psf, perfect = dataset_files.write_psfs(self.out, cam, self.psf_samples)
         stats = {}
         for name, half in halves.items():
             n = half.telemetry.filled
@@ -375,22 +319,6 @@ class Observation:
         }
         atomic_write_json(self.out / "summary.json", summary)
         return summary
-
-
-def _set_primary_keywords(path: Path, angles: np.ndarray, rows: list) -> None:
-    """PARANG, EL, AZ of the first frame and the rotator keywords in the cube's primary header.
-    Pupil tracking: ROTPOSN and INSTANGL are written so that pyKLIP's vertical angle
-    PARANG + ROTPOSN - INSTANGL - 0.262 deg equals PARANG, the angles of angles.fits."""
-    with fits.open(path, mode="update") as hdul:
-        h = hdul[0].header
-        if len(angles):
-            h["PARANG"] = (float(angles[0]), "parallactic angle of the first frame (deg)")
-            h["EL"] = (rows[0][2], "elevation of the first frame (deg)")
-            h["AZ"] = (rows[0][3], "azimuth of the first frame (deg)")
-            h["UTC"] = (rows[0][1], "start of the first frame")
-        h["ROTPOSN"] = (-PYKLIP_OFFSET_DEG, "rotator position (deg), pupil tracking")
-        h["INSTANGL"] = (0.0, "instrument angle (deg)")
-        h["ROTMODE"] = ("vertical angle", "pupil tracking")
 
 
 def observe(cfg: Config, out_dir: str | Path, progress: Callable[[int], None] | None = None) -> dict:

@@ -159,7 +159,7 @@ def test_the_reference_slopes_encode_the_controlled_part_of_the_ncpa(ho_gain):
 def _science_frames(obs, n_frames):
     """The next ``n_frames`` integrator science frames of an Observation, as written, and their
     parallactic angles."""
-    from e2e.observation import Half
+    from e2e.dataset_files import Half
     from e2e.telemetry import Telemetry
 
     frames, angles = [], []
