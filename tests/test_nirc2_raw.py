@@ -10,6 +10,7 @@ from astropy.io import fits
 import e2e
 from conftest import tiny_observation
 from e2e import sky
+from e2e.config import ConfigError
 from e2e.nirc2_raw import _hms, sampling
 
 SEPARATION_LOD, POSITION_ANGLE_DEG = 6.0, 30.0
@@ -60,7 +61,11 @@ def test_raw_files_are_keyed_as_nirc2_writes_them(raw_sequence):
 
 
 def test_sampling_modes_and_clock_strings():
+    """CDS and MCDS as NIRC2 names them; an odd number of reads (not as many at the end of a
+    coadd as at its start) is refused at load."""
     assert sampling(2) == (2, 1) and sampling(16) == (3, 8)
+    with pytest.raises(ConfigError, match=r"science.fowler_samples = 3 is invalid: input should be a multiple of 2"):
+        tiny_observation(science={"fowler_samples": 3})
     assert _hms(23.9999999) == "00:00:00.000" and _hms(1.5) == "01:30:00.000"
 
 

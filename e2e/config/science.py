@@ -139,8 +139,9 @@ class ScienceConfig(Section):
         "predictor's history (order + lag frames) refills (choice: 10 ms at 1 kHz)."
     )
     fowler_samples: int = Field(
-        2, ge=2, le=64, description="Detector reads per coadd (NIRC2 SAMPMODE 2, CDS: 2; choice: CDS, "
-        "as for L' in a high background). Sets the read time of the sky clock."
+        2, ge=2, le=64, multiple_of=2, description="Detector reads per coadd, as many at its start as at "
+        "its end (NIRC2 SAMPMODE 2, CDS: 2; SAMPMODE 3, MCDS: 2 x MULTISAM; choice: CDS, as for L' in a high "
+        "background). Sets the read time of the sky clock."
     )
     readout_px: int = Field(
         1024, ge=16, le=1024, description="Side of the area NIRC2 reads (px), for the sky clock only "
