@@ -293,8 +293,9 @@ def _contrast_curve(cube, angles, psf, fwhm_px, pxscale_arcsec, starphot, sigma,
         trans_r, trans_t = _vip_transmission(np.asarray(transmission, dtype=float), cube.shape[-1])
         through = through * InterpolatedUnivariateSpline(trans_r, trans_t, k=1)(sep)
     sigma_t = student_sigma(sep, fwhm_px, sigma)
-    gauss = clipped_to_nan(sigma * noise / through / float(starphot))
-    student = clipped_to_nan(sigma_t * noise / through / float(starphot))
+    with np.errstate(divide="ignore", invalid="ignore"):  # a zero throughput is no detection: NaN
+        gauss = clipped_to_nan(sigma * noise / through / float(starphot))
+        student = clipped_to_nan(sigma_t * noise / through / float(starphot))
     if np.all(np.isnan(student)):
         raise PipelineInputError(
             f"Every contrast value hit VIP's clip at 1: starphot = {starphot:g} is probably not "
