@@ -5,7 +5,9 @@ phase ramps), computed faster, for the many median-ADI reductions of a contrast 
 array four times per shear; a contrast curve rotates the same frame sizes by the same angles
 hundreds of times (VIP pads each frame 4x first). :func:`rotate_fft` is the same arithmetic with
 the ramps cached per (shape, angle) and the shifts folded into them (``fftshift(P x
-fftshift(X)) = fftshift(P) x X`` for even sizes, and consecutive shifts cancel). It agrees with
+fftshift(X)) = fftshift(P) x X`` for even sizes, and consecutive shifts cancel), and the first
+shear skipped on the rows that are zero (three quarters of them in VIP's padded frames: a row
+shear keeps a zero row zero). It agrees with
 VIP's to ~1e-13 of the frame's peak (``tests/test_pipelines_adi.py``). :func:`fast_vip_rotation`
 puts it in VIP's place for the duration of a ``with`` block, so that VIP's own frame handling
 (padding, masks, derotation, median ADI) is unchanged.
@@ -67,7 +69,8 @@ def rotate_fft(array: np.ndarray, angle: float) -> np.ndarray:
     array_in = np.ascontiguousarray(array_in[:-1, :-1])
     shear_x, shear_y = _ramps(array_in.shape, (y_ori, x_ori), float(dangle))
     s = np.fft.fftshift(array_in).astype(complex)
-    s = scipy.fft.ifft(shear_x * scipy.fft.fft(s, axis=1), axis=1)
+    rows = np.flatnonzero(np.any(s != 0, axis=1))  # the first shear keeps a zero row zero (VIP pads 4x)
+    s[rows] = scipy.fft.ifft(shear_x[rows] * scipy.fft.fft(s[rows], axis=1), axis=1)
     s = scipy.fft.ifft(shear_y * scipy.fft.fft(s, axis=0), axis=0)
     s = scipy.fft.ifft(shear_x * scipy.fft.fft(s, axis=1), axis=1)
     s = np.fft.fftshift(s).real
