@@ -68,10 +68,10 @@ class Run:
     def part(self, name: str | None) -> np.ndarray:
         """Frames of one part, ``"integrator"`` or ``"predictor"`` (before / after the swap),
         after the loop has settled; ``None``: all frames after the settling."""
-        on = self.scalars["predictor_on"].astype(bool)
-        keep = np.ones(len(on), bool) if name is None else (on if name == "predictor" else ~on)
         if name not in (None, "integrator", "predictor"):
             raise ConfigError(f"part must be 'integrator', 'predictor' or None, not {name!r}.")
+        on = self.scalars["predictor_on"].astype(bool)
+        keep = np.ones(len(on), bool) if name is None else (on if name == "predictor" else ~on)
         keep[:self.summary["settle_frames"]] = False
         return keep
 

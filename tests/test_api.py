@@ -36,6 +36,8 @@ def test_simulate_returns_telemetry_summary_and_psds(run):
     """The PSD of CL_FILT is scipy's Welch PSD of the settled integrator frames in nm of OPD
     (0.6 um/V), the mean over actuators; the parts split the settled frames."""
     assert run.summary["switch_frame"] is not None and "ratios" in run.summary
+    with pytest.raises(ConfigError, match="part must be"):
+        run.part("both")
     keep = run.part("integrator")
     f, psd = run.psd("CL_FILT", part="integrator", nperseg=64)
     assert f[-1] == pytest.approx(run.frame_rate_hz / 2) and np.all(psd >= 0)
