@@ -23,7 +23,8 @@ random streams, sky clock) is forked; the integrator runs the ``drop_frames`` an
 frames on one copy, the predictor (swapped in at the fork) the same frames on the other, so both
 see the same stretch of sky, new to the predictor.
 
-Output layout and formats: docs/FORMATS.md.
+Output layout and formats: docs/FORMATS.md (written by ``e2e/dataset_files.py``; the NIRC2 raw
+files of ``--raw`` by ``e2e/nirc2_raw.py``).
 """
 from __future__ import annotations
 
