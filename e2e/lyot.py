@@ -82,9 +82,11 @@ def lyot_stop(name: str, grid: hcipy.Grid) -> hcipy.Field:
     return hcipy.evaluate_supersampled(makers[name](), grid, PUPIL_SUPERSAMPLING)
 
 
-def default_stop_name(band: str, coronagraph: bool) -> str:
-    """Stop used when the config says ``auto``: the 2018 stop in L', ours in K and Br gamma, and
-    no stop without the coronagraph (Strehl images of the full pupil)."""
-    if not coronagraph:
+def stop_name(science_cfg) -> str:
+    """The stop a ``[science]`` config asks for; ``auto``: the 2018 stop in L', ours in K and Br
+    gamma, and no stop without the coronagraph (Strehl images of the full pupil)."""
+    if science_cfg.lyot_stop != "auto":
+        return science_cfg.lyot_stop
+    if not science_cfg.coronagraph:
         return "open"
-    return "lband_2018" if band == "Lp" else "kband"
+    return "lband_2018" if science_cfg.band == "Lp" else "kband"

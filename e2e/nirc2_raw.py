@@ -62,13 +62,11 @@ def raw_header(cfg: Config, t_start_s: float, number: int, controller: str, pxsc
     """Primary header of raw frame ``number`` starting at sky time ``t_start_s`` (s after the
     sequence start), as NIRC2 writes it (module docstring)."""
     sc, target, obs = cfg.science, cfg.target, cfg.observation
-    elapsed = t_start_s if obs.field_rotation else 0.0
-    pa, el, az, ha_h = sky.pointing(target.dec_deg, target.hour_angle_start_h, elapsed)
+    pa, el, az, ha_h = sky.pointing(target.dec_deg, target.hour_angle_start_h, obs.pointing_time_s(t_start_s))
     start = sky.utc_at(obs.date_obs, obs.start_utc_h, t_start_s)
     stop = sky.utc_at(obs.date_obs, obs.start_utc_h, t_start_s + sc.exposure_span_s)
     lst_h = sky.local_sidereal_time_h(start)
     sampmode, multisam = sampling(sc.fowler_samples)
-    stop_name = lyot.default_stop_name(sc.band, sc.coronagraph) if sc.lyot_stop == "auto" else sc.lyot_stop
     h = fits.Header()
     for key, value, comment in (
         ("TELESCOP", "Keck II", "telescope"), ("INSTRUME", "NIRC2", "instrument"),
@@ -82,9 +80,9 @@ def raw_header(cfg: Config, t_start_s: float, number: int, controller: str, pxsc
         ("MJD-OBS", _mjd(start), "MJD at the exposure start"),
         ("ITIME", sc.itime_s, "integration time per coadd (s)"), ("COADDS", sc.coadds, "coadds"),
         ("SAMPMODE", sampmode, "2: CDS, 3: MCDS"), ("MULTISAM", multisam, "reads per MCDS group"),
-        ("FILTER", f"{_band(cfg).nirc2_filter} + clear", "filter wheels"),
+        ("FILTER", f"{sky.BANDS[sc.band].nirc2_filter} + clear", "filter wheels"),
         ("SLITNAME", SLITNAME[bool(sc.coronagraph)], "focal-plane mask"),
-        ("PMSNAME", PMSNAME[stop_name], "pupil mask"),
+        ("PMSNAME", PMSNAME[lyot.stop_name(sc)], "pupil mask"),
         ("ROTMODE", "vertical angle", "pupil tracking"),
         ("ROTPOSN", ROTPOSN_DEG, "rotator user position (deg)"),
         ("ROTPPOSN", ROTPOSN_DEG + el, "rotator physical position (deg)"),
@@ -109,10 +107,6 @@ def _mjd(t) -> float:
     from astropy.time import Time
 
     return float(Time(t, scale="utc").mjd)
-
-
-def _band(cfg: Config) -> sky.Band:
-    return sky.BANDS[cfg.science.band]
 
 
 def _padded(frame: np.ndarray, side_px: int) -> tuple[np.ndarray, int]:

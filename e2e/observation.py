@@ -55,6 +55,7 @@ from .threads import single_threaded_blas
 
 log = logging.getLogger(__name__)
 
+
 def reference_opd(cfg: Config, system: AOSystem, camera: ScienceCamera, rcond: float = 1e-3) -> np.ndarray:
     """WFS-path OPD that S_ref encodes (m, full pupil grid): minus the NCPA's projection on the
     modes the integrator controls (the first ``num_modes``, those of nonzero modal gain), a
@@ -118,7 +119,7 @@ class Observation:
         """Parallactic angle, elevation and azimuth (deg) at sky time ``t_s`` (an internal source,
         ``field_rotation = false``, stays at its start)."""
         t = self.cfg.target
-        pa, el, az, _ = sky.pointing(t.dec_deg, t.hour_angle_start_h, t_s if self.cfg.observation.field_rotation else 0.0)
+        pa, el, az, _ = sky.pointing(t.dec_deg, t.hour_angle_start_h, self.cfg.observation.pointing_time_s(t_s))
         return pa, el, az
 
     def _utc(self, t_s: float) -> str:

@@ -6,9 +6,8 @@ argued in ``docs/SCIENCE.md``).
 """
 from __future__ import annotations
 
-from typing import Literal
-
 import datetime
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
@@ -37,6 +36,11 @@ class ObservationConfig(Section):
     date_obs: str = Field("2021-07-28", min_length=8, description="DATE-OBS of the first frame (UT date; "
                           "choice: the night of the paper's July 27 data, HST).")
     start_utc_h: float = Field(8.0, ge=0, lt=24, description="UT hour of the first frame (choice).")
+
+    def pointing_time_s(self, sky_time_s: float) -> float:
+        """Clock time (s) at which the pointing is taken: ``sky_time_s``, or 0 for an internal
+        source (``field_rotation = false``), which stays where it started."""
+        return sky_time_s if self.field_rotation else 0.0
 
     @field_validator("date_obs")
     @classmethod
@@ -181,17 +185,20 @@ class ScienceConfig(Section):
             )
         return self
 
+    def ao_frames(self, frame_rate_hz: float) -> int:
+        """AO frames simulated per NIRC2 frame: ao_seconds_per_frame at ``frame_rate_hz``, at least 1."""
+        return max(1, int(round(self.ao_seconds_per_frame * frame_rate_hz)))
+
     def segments(self, frame_rate_hz: float) -> int:
         """AO segments per frame: ``segments_per_frame``, or one per snapshot, at most
         :data:`MAX_AUTO_SEGMENTS`."""
         if self.segments_per_frame is not None:
             return self.segments_per_frame
-        n_ao = max(1, int(round(self.ao_seconds_per_frame * frame_rate_hz)))
-        return int(min(max(n_ao // self.snapshot_every, 1), MAX_AUTO_SEGMENTS))
+        return int(min(max(self.ao_frames(frame_rate_hz) // self.snapshot_every, 1), MAX_AUTO_SEGMENTS))
 
     def check_segments(self, frame_rate_hz: float) -> None:
         """Each of several segments must hold at least one snapshot (raises ValueError)."""
-        n_ao = max(1, int(round(self.ao_seconds_per_frame * frame_rate_hz)))
+        n_ao = self.ao_frames(frame_rate_hz)
         segments = self.segments(frame_rate_hz)
         if segments > 1 and n_ao // segments < self.snapshot_every:
             raise ValueError(

@@ -95,8 +95,7 @@ class SciencePupil:
         self.resample = _Resampler(pupil_grid, self.grid)
         self.aperture = self._on_grid(aperture, keck_aperture)
         if lyot_stop is None:
-            name = cfg.lyot_stop
-            self.lyot_stop_name = lyot.default_stop_name(cfg.band, cfg.coronagraph) if name == "auto" else name
+            self.lyot_stop_name = lyot.stop_name(cfg)
             self.stop = np.asarray(lyot.lyot_stop(self.lyot_stop_name, self.grid)).reshape(self.grid.shape)
         else:
             self.lyot_stop_name = "custom"
