@@ -51,14 +51,9 @@ def build_report(directory: str | Path, out: str | Path | None = None, **overrid
 
     ``overrides`` are :class:`~pipelines.process.ContrastSettings` fields (e.g. ``nbranch``).
     """
-    root = Path(directory)
-    if not root.is_dir():
-        raise PipelineInputError(f"The dataset directory {root} does not exist.")
+    root, psf, summary, settings = _read_dataset(directory, overrides)
     out = Path(out) if out else root / "report"
     figdir = out / "figures"
-    psf = io.read_psf(root / "psf.fits")
-    summary = io.read_summary(root / "summary.json")
-    settings = settings_from_summary(summary, psf, **overrides)
     result = {"dataset": str(root), "outputs": str(out)}
     pair = _contrast(root, out, figdir, psf, settings)
     result.update(process.pair_summary(pair, settings))
@@ -93,11 +88,18 @@ def contrast_gain(directory: str | Path, **overrides) -> process.PairResult:
         ``.log_gain_range`` (mean ln gain over 3-7 lambda/D), each an
         :class:`~pipelines.uncertainty.Estimate` of ln gain (``.interval(0.68)``), the curves.
     """
+    root, psf, _, settings = _read_dataset(directory, overrides)
+    return _pair(root, psf, settings)
+
+
+def _read_dataset(directory: str | Path, overrides: dict) -> tuple[Path, np.ndarray, dict, process.ContrastSettings]:
+    """The dataset's folder, off-axis PSF, summary and contrast settings (with ``overrides``)."""
     root = Path(directory)
     if not root.is_dir():
         raise PipelineInputError(f"The dataset directory {root} does not exist.")
     psf = io.read_psf(root / "psf.fits")
-    return _pair(root, psf, settings_from_summary(io.read_summary(root / "summary.json"), psf, **overrides))
+    summary = io.read_summary(root / "summary.json")
+    return root, psf, summary, settings_from_summary(summary, psf, **overrides)
 
 
 def _pair(root: Path, psf: np.ndarray, settings: process.ContrastSettings) -> process.PairResult:
