@@ -19,16 +19,16 @@ gives the same angle.
 """
 from __future__ import annotations
 
-import csv
-import io
 from pathlib import Path
 
 import numpy as np
 from astropy.io import fits
 
+from pipelines.io import write_rows
+
 from . import __version__, lyot, sky
 from .config import Config
-from .io import atomic_path, atomic_write_hdul
+from .io import atomic_write_hdul
 
 #: NIRC2 narrow-camera offset of the position angle after the 2015 servicing (deg; pyKLIP, Service et al. 2016)
 NARROW_PA_OFFSET_DEG = -0.262
@@ -141,9 +141,5 @@ def write_raw(dataset_dir: str | Path, cfg: Config) -> list[Path]:
                 atomic_write_hdul(path, fits.HDUList([fits.PrimaryHDU(data, h)]))
                 paths.append(path)
                 rows.append((h["FILENAME"], controller, f"{h['PARANG']:.6f}", h["DATE-OBS"], h["UTC"]))
-    text = io.StringIO()
-    csv.writer(text, lineterminator="\n").writerows([("file", "controller", "parang_start_deg", "date_obs", "utc"),
-                                                     *rows])
-    with atomic_path(raw / "frames.csv") as tmp:
-        Path(tmp).write_text(text.getvalue())
+    write_rows(raw / "frames.csv", ("file", "controller", "parang_start_deg", "date_obs", "utc"), rows)
     return paths

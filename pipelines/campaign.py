@@ -128,9 +128,7 @@ def write_summary_csv(path: Path, rows: list[dict]) -> None:
             return "nan"
         return repr(float(v)) if isinstance(v, (float, np.floating)) else str(v)
 
-    with io.atomic_path(path) as tmp:
-        lines = [",".join(SUMMARY_COLUMNS)] + [",".join(fmt(r.get(c)) for c in SUMMARY_COLUMNS) for r in rows]
-        tmp.write_text("\n".join(lines) + "\n")
+    io.write_rows(path, SUMMARY_COLUMNS, [[fmt(r.get(c)) for c in SUMMARY_COLUMNS] for r in rows])
 
 
 def _figures(out: Path, tables: dict, tele: dict) -> None:

@@ -63,6 +63,14 @@ def write_json(path: str | os.PathLike, obj: object) -> Path:
     return Path(path)
 
 
+def write_rows(path: str | os.PathLike, header: Sequence[str], rows: Sequence[Sequence[str]]) -> Path:
+    """Write a CSV of text cells (a header row, then ``rows``) atomically."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as fh:
+            csv.writer(fh, lineterminator="\n").writerows([list(header), *rows])
+    return Path(path)
+
+
 def write_csv(path: str | os.PathLike, columns: Mapping[str, Sequence[float]]) -> Path:
     """Write equal-length ``columns`` (name -> values) as a CSV with a header row, atomically."""
     names = list(columns)
