@@ -67,13 +67,15 @@ class Run:
 
     def part(self, name: str | None) -> np.ndarray:
         """Frames of one part, ``"integrator"`` or ``"predictor"`` (before / after the swap),
-        after the loop has settled; ``None``: all frames after the settling."""
+        each without its first ``settle_frames`` (the frames the summary's statistics use);
+        ``None``: all frames after the first settling."""
+        from .simulation import settled
+
         if name not in (None, "integrator", "predictor"):
             raise ConfigError(f"part must be 'integrator', 'predictor' or None, not {name!r}.")
         on = self.scalars["predictor_on"].astype(bool)
-        keep = np.ones(len(on), bool) if name is None else (on if name == "predictor" else ~on)
-        keep[:self.summary["settle_frames"]] = False
-        return keep
+        mask = np.ones(len(on), bool) if name is None else (on if name == "predictor" else ~on)
+        return settled(mask, self.summary["settle_frames"])
 
     def psd(self, stream: str = "CL_FILT", part: str | None = None, nperseg: int = 1024
             ) -> tuple[np.ndarray, np.ndarray]:
@@ -106,6 +108,12 @@ class Run:
                              decimate=step, nperseg=nperseg)
 
 
+def check_seconds(seconds: float, label: str) -> None:
+    """A simulated time must be finite, in (0, 3600] s; ``label`` names it in the error."""
+    if not (np.isfinite(seconds) and 0 < seconds <= 3600):
+        raise ConfigError(f"{label} is invalid: it must be a finite number of seconds in (0, 3600].")
+
+
 def simulate(cfg: Config, seconds: float | None = None, predictor: bool = False,
              progress: Callable[[int], None] | None = None) -> Run:
     """Run the closed loop, as ``pwfc simulate``.
@@ -130,8 +138,8 @@ def simulate(cfg: Config, seconds: float | None = None, predictor: bool = False,
     """
     from .simulation import simulate as _simulate
 
-    if seconds is not None and not (np.isfinite(seconds) and 0 < seconds <= 3600):
-        raise ConfigError(f"seconds = {seconds} is invalid: it must be a finite number of seconds in (0, 3600].")
+    if seconds is not None:
+        check_seconds(seconds, f"seconds = {seconds}")
     result = _simulate(cfg, seconds, progress=progress, with_predictor=predictor)
     return Run(result.telemetry, result.summary, cfg.wfs.frame_rate_hz, cfg.dm.volts_to_opd_um)
 

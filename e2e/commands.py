@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
@@ -90,12 +89,11 @@ def cmd_validate(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    from .api import simulate
+    from .api import check_seconds, simulate
 
     cfg = load_system(args)
     seconds = cfg.loop.seconds if args.seconds is None else args.seconds
-    if not (math.isfinite(seconds) and 0 < seconds <= 3600):
-        raise UserError(f"--seconds {seconds} is invalid: it must be a finite number of seconds in (0, 3600].")
+    check_seconds(seconds, f"--seconds {seconds}")
     check_out_dir(args.out)  # before the run, so a bad --out does not waste it
     n_frames = int(round(seconds * cfg.wfs.frame_rate_hz))
     with progress_bar(n_frames, "simulate") as bar:

@@ -44,7 +44,9 @@ def test_simulate_returns_telemetry_summary_and_psds(run):
     nm = run.telemetry.vectors["CL_FILT"][keep] * run.volts_to_opd_um * 1e3
     _, expected = welch(nm, fs=1000.0, nperseg=64, axis=0)
     np.testing.assert_allclose(psd, expected.mean(axis=1), rtol=1e-5)
-    assert run.part("predictor").sum() + keep.sum() + run.summary["settle_frames"] == len(run.scalars["time_s"])
+    # each part drops its own first settle_frames, as the summary's statistics do
+    assert run.part("predictor").sum() + keep.sum() + 2 * run.summary["settle_frames"] == len(run.scalars["time_s"])
+    assert run.part("integrator").sum() + run.summary["settle_frames"] == run.summary["switch_frame"]
     with pytest.raises(ConfigError, match="stream must be one of"):
         run.psd("WFS")
     with pytest.raises(ConfigError, match="seconds = nan is invalid"):
