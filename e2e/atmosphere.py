@@ -7,15 +7,25 @@ The KAON 303 seven-layer profile or a single layer. Each layer's phase power is 
   phase power moves as frozen flow (Poyneer, van Dam & Veran 2009, from Keck and Altair
   telemetry; docs/SOURCES.md); the default f = 0.3 is the middle of that range.
 - **Evolving** (1 - f of the power in the controllable band, the DM's Fourier square
-  ``|f_x|, |f_y| <= 1 / (2 pitch)``): each spatial Fourier mode k of the layer is a first-order
-  autoregressive process in place (Srinath et al. 2015, Opt. Express 23, 33335, without their
-  translation term), ``c_k(t + dt) = a_k c_k(t) + sqrt(1 - a_k^2) n_k``, ``a_k = exp(-dt / tau_k)``.
-  Its decorrelation time follows the spatial frequency: the evolving part decorrelates over the
-  site's coherence time tau0 (0.314 r0 / v_eff) exactly as much as the layer's frozen flow
-  would, ``exp(-tau0 / tau_k) = J0(2 pi |k| v tau0)``, i.e. ``tau_k ~ 4 / (tau0 (2 pi |k| v)^2)``
-  (our choice: the evolving part keeps the measured coherence time of the site, so the
-  integrator's servo-lag error stays that of the winds; what changes is that only the frozen
-  part can be predicted from its past).
+  ``|f_x|, |f_y| <= 1 / (2 pitch)``): each spatial Fourier mode k is a first-order autoregressive
+  process in place, ``c_k(t + dt) = a_k c_k(t) + sqrt(1 - a_k^2) n_k``, ``a_k = exp(-dt / tau_k)``
+  (Srinath et al. 2015, Opt. Express 23, 33335, boiling without their translation term). Two
+  models of its decorrelation time (``atmosphere.evolution``):
+
+  - ``"slow"`` (default): slow evolution, the power no wind peak identifies (Poyneer, van Dam &
+    Veran 2009 find 60-80 % of it) boiling in place on the time scale of turbulent eddies, not of
+    the wind: ``tau_k = boiling_time_s (|k| / k_c)^(-2/3)``, ``k_c = 1 / (2 pitch)`` the DM's
+    cutoff, the Kolmogorov scaling of an eddy's turnover time with its size (tau ~ l^(2/3)
+    eps^(-1/3)); ``boiling_time_s`` (1 s at the cutoff) is a labelled choice with its range in
+    docs/SOURCES.md, bounded below by the 1-10 ms over which frozen flow is accurate (Schoeck &
+    Spillar 2000). The site's coherence time is then set by the translation of the frozen share,
+    as a MASS sees it.
+  - ``"wind_matched_ar1"`` (the model of earlier versions, kept to reproduce their results): the
+    evolving part decorrelates over the site's coherence time tau0 (0.314 r0 / v_eff) exactly as
+    much as the layer's frozen flow would, ``exp(-tau0 / tau_k) = J0(2 pi |k| v tau0)``, i.e.
+    ``tau_k ~ 4 / (tau0 (2 pi |k| v)^2)``. It carries the wind's servo-lag error with white
+    increments, so no predictor beats "hold the last value" on it: a sky that caps prediction by
+    construction (docs/SCIENCE.md, "What the sky allows").
 
 **Frozen screens never repeat.** Each layer's frozen part is a chain of independent periodic FFT
 screens (each side at least three outer scales, so tip/tilt keeps its von Karman variance, and
@@ -236,17 +246,54 @@ def shifted(screen: np.ndarray, offset_px: np.ndarray, n: int) -> np.ndarray:
     return sum(wy[i] * along_x[i:i + n] for i in range(4))
 
 
+def wind_matched_times_s(specs: list[LayerSpec], tau0_s: float):
+    """The ``"wind_matched_ar1"`` decorrelation times: a function of the modes' spatial frequency
+    ``kr`` (cycles per m) giving (Cn2 weight (groups, 1), tau_k (groups, modes), s), one group per
+    wind speed, ``tau_k = -tau0 / ln J0(2 pi |k| v tau0)`` (module docstring)."""
+    speeds = sorted({s.speed_mps for s in specs})
+    cn2 = np.array([sum(s.cn2_fraction for s in specs if s.speed_mps == v) for v in speeds])[:, None]
+
+    def times(kr: np.ndarray):
+        speed_tau0 = np.array(speeds)[:, None] * tau0_s if np.isfinite(tau0_s) else np.zeros((len(speeds), 1))
+        x = np.minimum(2 * np.pi * kr[None, :] * speed_tau0, 2.4)  # J0 > 0 up to 2.405
+        with np.errstate(divide="ignore"):
+            return cn2, np.where(x > 0, -tau0_s / np.log(scipy.special.j0(x)), np.inf)
+    return times
+
+
+BOILING_EXPONENT = -2.0 / 3.0
+"""tau_k ~ |k|^(-2/3): the Kolmogorov turnover time of an eddy of size l, l^(2/3) eps^(-1/3)."""
+
+
+def slow_boiling_times_s(boiling_time_s: float, cutoff_per_m: float):
+    """The ``"slow"`` decorrelation times: one group holding all the Cn2 (every layer boils
+    alike), ``tau_k = boiling_time_s (|k| / cutoff)^(-2/3)`` (s), ``cutoff`` the DM's Nyquist
+    frequency (cycles per m)."""
+    def times(kr: np.ndarray):
+        return np.ones((1, 1)), (boiling_time_s * (kr / cutoff_per_m) ** BOILING_EXPONENT)[None, :]
+    return times
+
+
+def decorrelation_times(cfg: AtmosphereConfig, specs: list[LayerSpec], tau0_s: float, cutoff_per_m: float):
+    """The evolving part's decorrelation times of ``cfg.evolution`` (a function of |k|, cycles
+    per m, giving (Cn2 weight (groups, 1), tau_k (groups, modes)))."""
+    if cfg.evolution == "slow":
+        return slow_boiling_times_s(cfg.boiling_time_s, cutoff_per_m)
+    return wind_matched_times_s(specs, tau0_s)
+
+
 class EvolvingTurbulence:
-    """The evolving share (1 - f) of every layer's power in the controllable band: per layer and
-    Fourier mode k of a grid of period twice the pupil, an AR(1) in place with decorrelation
-    time ``tau_k = -tau0 / ln J0(2 pi |k| v tau0)``; OPD in m at r0 = 1 m (500 nm).
+    """The evolving share (1 - f) of every layer's power in the controllable band: per Fourier
+    mode k of a grid of period twice the pupil, an AR(1) in place with decorrelation time tau_k
+    given by ``decorrelation`` (:func:`slow_boiling_times_s` or :func:`wind_matched_times_s`);
+    OPD in m at r0 = 1 m (500 nm).
 
     The field is real, so one mode of each pair (k, -k) is kept (``2 Re sum c_k exp(2 pi i k.x)``);
-    layers of the same wind speed share their decorrelation times, so their AR(1) processes add
-    up to one (the variances add), which saves random draws."""
+    layers of the same decorrelation times form one group, whose AR(1) processes add up to one
+    (the variances add), which saves random draws."""
 
-    def __init__(self, specs: list[LayerSpec], n_pupil: int, pixel_m: float, band: ControllableBand,
-                 frozen_fraction: float, tau0_s: float, outer_scale_m: float, rng: np.random.Generator):
+    def __init__(self, n_pupil: int, pixel_m: float, band: ControllableBand, frozen_fraction: float,
+                 outer_scale_m: float, rng: np.random.Generator, decorrelation):
         self.n, self.rng, self.t_s = n_pupil, rng, None
         k = band.frequencies
         ky, kx = np.meshgrid(k, k, indexing="ij")
@@ -254,14 +301,9 @@ class EvolvingTurbulence:
         self.ky, self.kx = ky[half], kx[half]
         kr = np.hypot(self.ky, self.kx)
         variance = (1.0 - frozen_fraction) * von_karman_psd(kr, 1.0, outer_scale_m) * band.step ** 2  # rad^2
-        speeds = sorted({s.speed_mps for s in specs})
-        cn2 = np.array([sum(s.cn2_fraction for s in specs if s.speed_mps == v) for v in speeds])[:, None]
+        cn2, self.tau_s = decorrelation(kr)  # (groups, 1), (groups, modes)
         # c = sigma (z1 + i z2) / sqrt(2), z standard normal: the pair (k, -k) then has 2 var(k)
         self.sigma = (np.sqrt(variance * cn2 / 2) * R0_WAVELENGTH_M / (2 * np.pi)).astype(np.float32)
-        speed_tau0 = np.array(speeds)[:, None] * tau0_s if np.isfinite(tau0_s) else np.zeros((len(speeds), 1))
-        x = np.minimum(2 * np.pi * kr[None, :] * speed_tau0, 2.4)  # J0 > 0 up to 2.405
-        with np.errstate(divide="ignore"):
-            self.tau_s = np.where(x > 0, -tau0_s / np.log(scipy.special.j0(x)), np.inf)  # (speeds, modes)
         self.state = self._normal() * self.sigma  # stationary start
         y = np.arange(n_pupil) * pixel_m
         rows, cols = np.unique(self.ky), np.unique(self.kx)
@@ -339,8 +381,9 @@ class Atmosphere:
         self.layers = [FrozenLayer(s, n_pupil, pixel_m, cfg.outer_scale_m, frozen_share, root + (i,))
                        for i, s in enumerate(self.specs)]
         self.tau0_s = coherence_time_s(self.specs, float(self.seeing.values_m[0]))
+        decorrelation = decorrelation_times(cfg, self.specs, self.tau0_s, control_limit_per_m)
         self.evolving = None if f == 1.0 else EvolvingTurbulence(
-            self.specs, n_pupil, pixel_m, band, f, self.tau0_s, cfg.outer_scale_m, np.random.default_rng(root + (99,)))
+            n_pupil, pixel_m, band, f, cfg.outer_scale_m, np.random.default_rng(root + (99,)), decorrelation)
         self._weights = np.array([np.sqrt(s.cn2_fraction) for s in self.specs])
         self._period = np.array([layer.period_s for layer in self.layers])
         m = 2 * len(self.layers)

@@ -152,20 +152,44 @@ def band_passed(opd: np.ndarray, dx: float, low: float = 0.15, high: float = 0.8
     return np.fft.ifft2(np.fft.fft2(opd * np.outer(w, w)) * mask).real
 
 
-def test_evolving_part_decorrelates_over_its_time_constants():
+@pytest.mark.parametrize("evolution", ["slow", "wind_matched_ar1"])
+def test_evolving_part_decorrelates_over_its_time_constants(evolution):
     """The evolving part alone (f = 0): its temporal autocorrelation at lag L follows
-    sum_k var_k exp(-L / tau_k) / sum_k var_k, the AR(1) of each Fourier mode."""
-    cfg = AtmosphereConfig(profile="single", wind_speed_mps=15.0, frozen_fraction=0.0)
+    sum_k var_k exp(-L / tau_k) / sum_k var_k, the AR(1) of each Fourier mode (the slow model at a
+    short boiling time, so that 40 s hold enough independent samples)."""
+    cfg = AtmosphereConfig(profile="single", wind_speed_mps=15.0, frozen_fraction=0.0, evolution=evolution,
+                           boiling_time_s=0.05)
     atm = Atmosphere(cfg, 32, 10.95, np.random.default_rng(6), control_limit_per_m=0.5 / 0.56)
     ev = atm.evolving
     var = np.abs(ev.sigma[0]) ** 2
     series = np.array([ev.opd_m(t).ravel() for t in np.arange(0.0, 40.0, 0.01)])
     series -= series.mean(axis=0)
+    expectations = []
     for lag_s in (0.05, 0.3):
         lag = int(round(lag_s / 0.01))
         measured = np.sum(series[lag:] * series[:-lag]) / np.sum(series * series)
         expected = np.sum(var * np.exp(-lag_s / ev.tau_s[0])) / np.sum(var)
         assert measured == pytest.approx(expected, abs=0.08)
+        expectations.append(expected)
+    if evolution == "slow":
+        assert 0.1 < min(expectations) < 0.9  # the lags probe the decay, not its ends
+
+
+def test_slow_evolution_boils_on_the_eddy_time_scale():
+    """The slow model's decorrelation time is boiling_time_s at the DM's cutoff and grows as
+    |k|^(-2/3) towards large scales (Kolmogorov's eddy turnover), the same for every layer: it does
+    not follow the winds, which the frozen share carries."""
+    cutoff = 0.5 / 0.56
+    for scale in (1.0, 3.0):
+        cfg = AtmosphereConfig(frozen_fraction=0.3, boiling_time_s=0.7, wind_speed_scale=scale)
+        ev = Atmosphere(cfg, 32, 10.95, np.random.default_rng(1), control_limit_per_m=cutoff).evolving
+        kr = np.hypot(ev.ky, ev.kx)
+        assert ev.tau_s.shape == (1, kr.size)
+        on_axis = np.isclose(kr, kr[np.argmin(np.abs(kr - cutoff))])
+        np.testing.assert_allclose(ev.tau_s[0][on_axis], 0.7 * (kr[on_axis] / cutoff) ** (-2 / 3), rtol=1e-12)
+        half = np.argmin(np.abs(kr - cutoff / 2))
+        assert ev.tau_s[0, half] / 0.7 == pytest.approx((kr[half] / cutoff) ** (-2 / 3), rel=1e-12)
+        assert ev.tau_s[0, half] > ev.tau_s[0][on_axis].max() * 1.5
 
 
 def test_coherence_time_of_kaon303():
@@ -209,10 +233,10 @@ def test_kaon303_profile_and_wind_scaling():
 
 
 def test_seeing_series_scales_the_phase_as_r0_to_the_minus_five_sixths(rng):
-    cfg = AtmosphereConfig(profile="single", wind_speed_mps=0.0, r0_m=[[0.0, 0.2], [1.0, 0.1]])
+    cfg = AtmosphereConfig(profile="single", wind_speed_mps=0.0, r0_m=[[0.0, 0.2], [1.0, 0.1]], frozen_fraction=1.0)
     atm = Atmosphere(cfg, 32, 10.95, rng, control_limit_per_m=0.5 / 0.56)
     assert SeeingSeries(cfg.r0_m)(0.5) == pytest.approx(0.15)
-    at_0 = np.std(atm.opd_m(0.0))  # no wind: the turbulence is static, only r0 changes
+    at_0 = np.std(atm.opd_m(0.0))  # no wind, all frozen: the turbulence is static, only r0 changes
     ratio = np.std(atm.opd_m(1.0)) / at_0
     assert ratio == pytest.approx((0.1 / 0.2) ** (-5 / 6), rel=1e-6)
 

@@ -71,10 +71,19 @@ class AtmosphereConfig(Section):
         "one per layer. Default: KAON 303 tabulates none, so its layers take the golden-angle sequence "
         "0, 137.5, 275, 52.5, 190, 327.5, 105 (our choice: no preferred direction); the single layer 0"))
     frozen_fraction: float = Field(0.3, ge=0, le=1, description=(
-        "share of the controllable phase power (the DM's Fourier square) that moves as frozen flow; the "
-        "rest evolves in place, each Fourier mode an AR(1) that decorrelates over the site's coherence "
-        "time as much as the frozen flow would (README). 0.3: Poyneer, van Dam & Veran 2009 measured "
-        "20-40 % on Keck and Altair telemetry. 1 = pure frozen flow (turbulence played on a DM)"))
+        "share of the controllable phase power (the DM's Fourier square) that moves as frozen flow with "
+        "each layer's wind; the rest evolves in place as `evolution` says. 0.3: Poyneer, van Dam & Veran "
+        "2009 measured 20-40 % on Keck and Altair telemetry. 1 = pure frozen flow (turbulence played on a DM)"))
+    evolution: Literal["slow", "wind_matched_ar1"] = Field("slow", description=(
+        "how the share that is not frozen flow evolves, each Fourier mode an AR(1) in place: 'slow', on "
+        "the time scale of turbulent eddies, tau_k = boiling_time_s (|k| / k_cutoff)^(-2/3); "
+        "'wind_matched_ar1' (earlier versions), decorrelating over tau0 as fast as the wind would move it, "
+        "a sky no predictor can predict beyond the frozen share"))
+    boiling_time_s: float = Field(1.0, gt=0, le=1e4, description=(
+        "decorrelation time of the 'slow' evolution at the DM's cutoff frequency (s), longer at larger "
+        "scales (k^(-2/3)). Choice: frozen flow is accurate over 1-10 ms (Schoeck & Spillar 2000) and wind "
+        "peaks persist over 10 s (Poyneer et al. 2009); 1 s lies between, configs/sky_sensitivity.toml "
+        "sweeps 0.03-3 s"))
     remove_ptt: bool = Field(False, description=(
         "remove piston, tip and tilt from the turbulence (the paper's July 27 daytime test)"))
 
