@@ -39,7 +39,7 @@ import numpy as np
 from pipelines.contrast import starphot
 
 from . import __version__, dataset_files, sky
-from .config import Config, ConfigError
+from .config import Config, ConfigError, burn_in_frames
 from .control.predictive import make_controller
 from .dataset_files import Half
 from .io import atomic_write_json
@@ -162,12 +162,12 @@ class Observation:
 
     def _catch_up(self, target_k: int) -> None:
         """Bring the AO clock to frame ``target_k``: nothing if it is there or ahead, the missing
-        frames if fewer than a burn-in, else a jump to ``burn_in_frames`` before it and the
+        frames if fewer than a burn-in, else a jump to a burn-in (:func:`burn_in_frames`) before it and the
         burn-in (outside the snapshots and the telemetry)."""
         gap = target_k - self.loop.k
         if gap <= 0:
             return
-        burn_in = self.cfg.science.burn_in_frames
+        burn_in = burn_in_frames(self.cfg)
         if gap > burn_in:
             self.loop.jump(gap - burn_in)
             self.jumps += 1
@@ -304,7 +304,7 @@ class Observation:
             "ao_frames_per_science_frame": self.n_ao,
             "snapshots_per_science_frame": self.n_snap,
             "segments_per_science_frame": self.n_seg,
-            "burn_in_frames": self.cfg.science.burn_in_frames,
+            "burn_in_frames": burn_in_frames(self.cfg),
             "ao_jumps": self.jumps,
             "frame_period_s": self.period_s,
             "exposure_span_s": self.span_s,
@@ -334,5 +334,5 @@ def total_ao_frames(cfg: Config) -> int:
     sc = cfg.science
     n_seg, seg_frames, _ = segment_schedule(sc.ao_seconds_per_frame, sc.snapshot_every, cfg.wfs.frame_rate_hz,
                                             sc.segments(cfg.wfs.frame_rate_hz))
-    per_frame = n_seg * (seg_frames + sc.burn_in_frames)
+    per_frame = n_seg * (seg_frames + burn_in_frames(cfg))
     return (2 * cfg.observation.frames_per_controller + 2 * cfg.observation.drop_frames) * per_frame

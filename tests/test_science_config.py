@@ -52,3 +52,17 @@ def test_every_field_documents_its_default():
     for model in (ObservationConfig, ScienceConfig, TargetConfig, CompanionConfig):
         for name, field in model.model_fields.items():
             assert field.description, f"{model.__name__}.{name} has no description"
+
+
+def test_burn_in_covers_the_predictors_history():
+    """After a jump of the AO clock the burn-in refills a predictor's history (order + lag frames)
+    and then runs the loop's 10-frame transient: order 20 at lag 2 needs 32 frames, more than the
+    configured 10; the integrator alone keeps the configured burn-in, and a longer one is kept."""
+    from e2e.config import burn_in_frames, config_from_dict
+
+    eof = {"kind": "eof", "order": 20, "lag": 2.0, "training_frames": 20_000}
+    assert burn_in_frames(config_from_dict({"science": {"burn_in_frames": 10}})) == 10
+    assert burn_in_frames(config_from_dict({"science": {"burn_in_frames": 10}, "predictor": eof})) == 32
+    assert burn_in_frames(config_from_dict({"science": {"burn_in_frames": 10},
+                                            "predictor": {**eof, "lag": 1.7}})) == 32
+    assert burn_in_frames(config_from_dict({"science": {"burn_in_frames": 50}, "predictor": eof})) == 50

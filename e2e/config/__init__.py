@@ -18,6 +18,7 @@ from .system import (POL_BUFFER_FRAMES, AtmosphereConfig, CalibrationConfig, Con
                      LoopConfig, TelescopeConfig, VibrationConfig, WFSConfig)
 
 __all__ = [
+    "burn_in_frames",
     "Config", "ConfigError", "load_config", "config_from_dict", "config_warnings", "eof_regressors", "AtmosphereConfig", "CalibrationConfig",
     "ControllerConfig", "DMConfig", "LoopConfig", "TelescopeConfig", "VibrationConfig", "WFSConfig",
     "POL_BUFFER_FRAMES", "ObservationConfig", "ScienceConfig", "TargetConfig", "CompanionConfig",
@@ -89,6 +90,20 @@ class Config(Section):
         except ValueError as exc:
             raise ValueError(f"science.{exc}") from None
         return self
+
+
+HISTORY_MARGIN_FRAMES = 10
+"""Frames run after a predictor's history (order + lag) has refilled in a burn-in: the loop's own
+transient ((1 - g)^10 = 6e-3 at g = 0.4)."""
+
+
+def burn_in_frames(cfg: Config) -> int:
+    """AO frames run after each jump of the AO clock: ``science.burn_in_frames``, and at least a
+    predictor's history (order + lag frames) plus :data:`HISTORY_MARGIN_FRAMES`, so that no
+    snapshot uses a regressor from before the jump (issue 18)."""
+    history = [ctrl.order + math.ceil(ctrl.lag) + HISTORY_MARGIN_FRAMES
+               for ctrl in (cfg.controller, cfg.predictor) if ctrl is not None and ctrl.kind != "integrator"]
+    return max([cfg.science.burn_in_frames, *history])
 
 
 def eof_regressors(ctrl: ControllerConfig, actuators_across: int) -> int:

@@ -139,8 +139,9 @@ class ScienceConfig(Section):
     )
     burn_in_frames: int = Field(
         10, ge=0, le=10_000, description="AO frames run after each jump, outside the snapshots and the "
-        "telemetry: the integrator re-converges ((1 - g)^k: 6e-3 after 10 frames at g = 0.4) and a "
-        "predictor's history (order + lag frames) refills (choice: 10 ms at 1 kHz)."
+        "telemetry, at least: the integrator re-converges ((1 - g)^k: 6e-3 after 10 frames at g = 0.4; "
+        "choice: 10 ms at 1 kHz). With a predictor the burn-in is raised to its order + lag + 10 frames, "
+        "so its history refills after the jump (summary.json: burn_in_frames)."
     )
     fowler_samples: int = Field(
         2, ge=2, le=64, multiple_of=2, description="Detector reads per coadd, as many at its start as at "
