@@ -44,6 +44,7 @@ from .control.predictive import make_controller
 from .dataset_files import Half
 from .io import atomic_write_json
 from .loop import ClosedLoop
+from .predictability import bound_summary
 from .rng import rng_for
 from .science import ScienceCamera, segment_schedule, snapshot_times_s
 from .simulation import make_loop, part_ratios, settle_frames, settled, stream_statistics
@@ -316,6 +317,8 @@ class Observation:
             "frozen_fraction": self.cfg.atmosphere.frozen_fraction,
             "protocol": self.cfg.observation.protocol,
             "seed": self.cfg.seed,
+            "evolution": self.cfg.atmosphere.evolution,
+            "perfect_predictor_bound": bound_summary(self.cfg, KECK_DIAMETER_M),
             "wall_seconds": time.perf_counter() - self.t_start,
             "pwfc_version": __version__,
         }

@@ -72,3 +72,17 @@ def perfect_predictor_bound(cfg: AtmosphereConfig, diameter_m: float, cutoff_per
     e = ring_errors(cfg, diameter_m, cutoff_per_m, lag_s, separations_lod)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(e["perfect"] > 0, np.sqrt(e["hold"] / e["perfect"]), np.where(np.isnan(e["hold"]), np.nan, np.inf))
+
+
+SUMMARY_SEPARATIONS_LOD = (2, 3, 4, 5, 7, 9)
+"""Separations (lambda/D) at which summary.json reports the bound."""
+
+
+def bound_summary(cfg, diameter_m: float) -> dict[str, float | None]:
+    """summary.json's ``perfect_predictor_bound``: the bound at the predictor's lag (``[predictor]``,
+    else ``[controller]``, frames at the loop rate) per separation, keyed by its lambda/D; null
+    where it is infinite (pure frozen flow) or beyond the DM."""
+    ctrl = cfg.predictor or cfg.controller
+    bound = perfect_predictor_bound(cfg.atmosphere, diameter_m, 0.5 / cfg.dm.pitch_m,
+                                    ctrl.lag / cfg.wfs.frame_rate_hz, SUMMARY_SEPARATIONS_LOD)
+    return {str(s): (float(b) if np.isfinite(b) else None) for s, b in zip(SUMMARY_SEPARATIONS_LOD, bound)}

@@ -14,6 +14,7 @@ from .config import Config, ConfigError, ControllerConfig
 from .control import LeakyIntegrator
 from .control.predictive import make_controller
 from .loop import ClosedLoop
+from .predictability import bound_summary
 from .rng import rng_for
 from .stability import predictor_loop_radius
 from .system import AOSystem, build_system
@@ -157,6 +158,11 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
         "turbulence_repeats_after_s": loop.atmosphere.repeats_after_s,  # null: never
         "frozen_fraction": cfg.atmosphere.frozen_fraction,
         "pwfc_version": __version__,
+        "evolution": cfg.atmosphere.evolution,
+        "perfect_predictor_bound": bound_summary(cfg, KECK_DIAMETER_M),
+        # [controller]'s integrator on its controlled modes: the loop gain each runs at, the slowest
+        # one's decay and the gain margin (e2e.stability.integrator_stability)
+        **integrator_stability(system.calibration, cfg.controller, cfg.loop.delay_frames),
     }
     if predicting is not None:
         integ = stream_statistics(telemetry.scalars, settled(~on, settle))

@@ -57,3 +57,16 @@ def test_the_wind_matched_sky_caps_prediction_and_the_slow_sky_does_not():
     bounds = [perfect_predictor_bound(AtmosphereConfig(wind_speed_scale=2.0, boiling_time_s=t), D_M, CUTOFF,
                                       0.002, [3])[0] for t in (0.03, 0.3, 3.0)]
     assert bounds[0] < 1.1 < bounds[1] < bounds[2]
+
+
+def test_summary_reports_the_bound_at_the_predictors_lag():
+    from e2e.config import config_from_dict
+    from e2e.predictability import bound_summary
+
+    cfg = config_from_dict({"atmosphere": {"wind_speed_scale": 2.0},
+                            "predictor": {"kind": "eof", "lag": 2.0, "training_frames": 20_000}})
+    out = bound_summary(cfg, D_M)
+    assert list(out) == ["2", "3", "4", "5", "7", "9"]
+    assert out["3"] == pytest.approx(perfect_predictor_bound(cfg.atmosphere, D_M, 0.5 / cfg.dm.pitch_m, 0.002, [3])[0])
+    frozen = config_from_dict({"atmosphere": {"frozen_fraction": 1.0}})
+    assert all(v is None for v in bound_summary(frozen, D_M).values())
