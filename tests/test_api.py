@@ -55,7 +55,9 @@ def test_simulate_returns_telemetry_summary_and_psds(run):
 
 def test_contrast_gain_of_a_dataset_is_the_report_s(tmp_path):
     out = tmp_path / "obs"
-    e2e.observe(tiny_observation(), out)
+    # near the zenith (17 deg of rotation per half): at the tiny config's 4.5 deg the companions at
+    # 3 lambda/D are all self-subtracted (throughput 0 to 1e-3) and the gain there can be NaN
+    e2e.observe(tiny_observation(target={"dec_deg": 21.0}), out)
     settings = {"nbranch": 1, "fc_iterations": 1}
     pair = pipelines.contrast_gain(out, **settings)
     report = pipelines.build_report(out, tmp_path / "report", **settings)
