@@ -1,4 +1,5 @@
 """User-facing errors: the command line prints their one-sentence message and exits with status 2."""
+from pipelines.outputs import OutputFolderError
 
 
 class UserError(Exception):
@@ -7,3 +8,8 @@ class UserError(Exception):
 
 class LoopDivergedError(UserError):
     """The AO loop went unstable (e.g. gain too high); nothing is written out as NaN."""
+
+
+class FolderError(UserError, OutputFolderError):
+    """An output folder pwfc may not write into, or a file in it that pwfc did not write
+    (``pipelines.outputs``)."""

@@ -1,5 +1,6 @@
 """Atomic file writing: write to a temporary name in the same folder, then rename, so an
-interrupted run never leaves a half-written file."""
+interrupted run never leaves a half-written file; every file is listed by the output folder
+being written first (``pipelines.outputs``: pwfc never overwrites a file it did not write)."""
 from __future__ import annotations
 
 import os
@@ -8,10 +9,20 @@ from pathlib import Path
 
 import numpy as np
 
+from pipelines import outputs
 from pipelines.io import atomic_path
 from pipelines.io import write_json as atomic_write_json  # one JSON writer for both packages
+from pipelines.outputs import claim
 
-__all__ = ["atomic_path", "atomic_write_json", "atomic_write_npz", "atomic_write_hdul", "StreamingCube"]
+from .errors import FolderError
+
+__all__ = ["atomic_path", "atomic_write_json", "atomic_write_npz", "atomic_write_hdul", "StreamingCube", "OutputFolder"]
+
+
+class OutputFolder(outputs.OutputFolder):
+    """The output folder of a command (``pipelines.outputs``), its errors UserErrors."""
+
+    Error = FolderError
 
 
 def atomic_write_npz(path: str | Path, **arrays: np.ndarray) -> None:
@@ -35,6 +46,7 @@ class StreamingCube:
         from astropy.io import fits
 
         self.path = Path(path)
+        claim(self.path)  # listed by the output folder before its temporary file exists
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
         os.close(fd)

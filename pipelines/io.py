@@ -20,6 +20,7 @@ import numpy as np
 from astropy.io import fits
 
 from .errors import PipelineInputError
+from .outputs import claim
 
 # --------------------------------------------------------------------------------------------
 # atomic writing
@@ -27,8 +28,10 @@ from .errors import PipelineInputError
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; on success rename it to ``path`` (atomic)."""
+    """Yield a temporary path next to ``path``; on success rename it to ``path`` (atomic). The
+    output folder being written lists ``path`` first (``pipelines.outputs``)."""
     path = Path(path)
+    claim(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
     try:
