@@ -7,7 +7,10 @@ Safety: a lock file keeps a second run out of DIR; a dataset is written in ``DIR
 and renamed into ``DIR/NAME`` (a replica: ``DIR/NAME/rNN``) only when complete, and the manifest
 (written atomically) marks it complete only then, so a run killed at any moment loses no
 completed dataset or replica and leaves no half-written file in place; ``--resume`` skips the
-completed ones, replica by replica. A task that fails is
+completed ones, replica by replica. DIR is written only if it is new, empty or a campaign of
+pwfc's (``pipelines.outputs``): the manifest lists every file the run wrote (a dataset's before it
+is moved in), ``--overwrite`` removes those and no other, and a dataset folder that pwfc did not
+write is refused before the run starts. A task that fails is
 retried once (a lost worker, a crash) and then reported as failed, never dropped; a deterministic
 failure of the dataset itself (e.g. an unstable loop) is reported at once.
 
@@ -33,8 +36,10 @@ from pipelines.campaign import CONTRAST_COLUMNS  # the campaign's tables are the
 
 from . import __version__
 from .config.campaign import Campaign
+from pipelines.outputs import CLI, MANIFEST, Recorder
+
 from .errors import UserError
-from .io import atomic_write_json
+from .io import OutputFolder, atomic_write_json
 
 log = logging.getLogger(__name__)
 
@@ -102,8 +107,9 @@ class ProgressFile:
 
 
 def run_dataset(config: dict, name: str, out_dir: str) -> dict:
-    """Observe one dataset, reduce it, and move it into ``out_dir/name``; returns its row and
-    timings. Runs in a Dask worker (top-level, so it pickles)."""
+    """Observe one dataset and reduce it in ``out_dir/.work/name``; returns its row, timings and
+    the files written there (relative paths; the main process moves them into ``out_dir/name``).
+    Runs in a Dask worker (top-level, so it pickles)."""
     from threadpoolctl import threadpool_limits
 
     from pipelines.report import build_report
@@ -113,11 +119,11 @@ def run_dataset(config: dict, name: str, out_dir: str) -> dict:
 
     cfg = Config.model_validate(config)
     out = Path(out_dir)
-    work = out / ".work" / name
-    shutil.rmtree(work, ignore_errors=True)
+    work = _work_dir(out, name)
+    shutil.rmtree(work, ignore_errors=True)  # DIR/.work is the run's own scratch folder
     work.mkdir(parents=True)
     progress = ProgressFile(_progress_path(out, name))
-    with threadpool_limits(limits=1):
+    with threadpool_limits(limits=1), Recorder(work).active() as written:
         t0 = time.perf_counter()
         try:
             summary = observe(cfg, work, progress=progress)
@@ -127,18 +133,40 @@ def run_dataset(config: dict, name: str, out_dir: str) -> dict:
         t1 = time.perf_counter()
         report = build_report(work)
         t2 = time.perf_counter()
-    timings = {"observe_s": t1 - t0, "pipelines_s": t2 - t1}
-    _write_contrast_csv(work)
-    row = summary_row(name, cfg, report)
-    atomic_write_json(work / "dataset.json", {"name": name, "row": row, "timings": timings,
-                                               "observe_summary": summary})
-    final = out / name
-    if final.exists():
-        shutil.rmtree(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(work, final)
+        timings = {"observe_s": t1 - t0, "pipelines_s": t2 - t1}
+        _write_contrast_csv(work)
+        row = summary_row(name, cfg, report)
+        atomic_write_json(work / "dataset.json", {"name": name, "row": row, "timings": timings,
+                                                   "observe_summary": summary})
     _progress_path(out, name).unlink(missing_ok=True)
-    return {"name": name, "row": row, "timings": timings}
+    return {"name": name, "row": row, "timings": timings, "files": sorted(written.files)}
+
+
+def _work_dir(out: Path, task: str) -> Path:
+    return out / ".work" / task
+
+
+def move_in(folder: OutputFolder, task: str, files: list[str]) -> None:
+    """Move a task's files from ``DIR/.work/TASK`` into ``DIR/TASK``, listed in the manifest
+    first: the files an older run of the task wrote there are removed, any other file stays, and
+    one of those in the way of a new file is an error (the task fails, nothing is moved)."""
+    out = folder.root
+    work, final = _work_dir(out, task), out / task
+    mine = [f"{task}/{rel}" for rel in files]
+    in_the_way = [f for f in mine if f not in folder.files and os.path.lexists(out / f)]
+    if in_the_way:
+        raise folder.Error(f"'{out / in_the_way[0]}' was not written by pwfc, which never overwrites such a file: "
+                           f"move it out of '{final}' and run again with {folder.labels['resume']}.")
+    folder.remove(sorted(f for f in folder.files if f.startswith(task + "/")))  # the task's older files
+    folder.add(mine)
+    if not os.path.lexists(final):  # the common case: one rename, the dataset appears whole
+        final.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(work, final)
+        return
+    for rel in files:  # someone else's files are in DIR/TASK: ours go in beside them
+        (final / rel).parent.mkdir(parents=True, exist_ok=True)
+        os.replace(work / rel, final / rel)
+    shutil.rmtree(work, ignore_errors=True)
 
 
 def _progress_path(out: Path, task: str) -> Path:
@@ -199,19 +227,46 @@ def new_manifest(campaign: Campaign) -> dict:
     }
 
 
-def load_manifest(out: Path, campaign: Campaign, resume: bool) -> dict:
-    path = out / "manifest.json"
-    if not path.exists():
-        return new_manifest(campaign)
-    if not resume:
-        raise UserError(f"'{out}' already holds a campaign (manifest.json): add --resume to continue it, "
-                        "or choose another --out.")
-    manifest = json.loads(path.read_text())
-    fresh = new_manifest(campaign)
+class CampaignFolder(OutputFolder):
+    """DIR of ``pwfc run`` (``pipelines.outputs``): continued with ``resume``; a dataset's
+    folder that exists must be pwfc's (hold files the manifest lists)."""
+
+    def __init__(self, out: Path, campaign: Campaign, *, resume: bool = False, overwrite: bool = False,
+                 labels: dict = CLI):
+        super().__init__(out, "run", overwrite=overwrite, resume=resume, resumable=True, scratch=(".lock",),
+                         labels=labels)
+        self.campaign = campaign
+
+    def check(self) -> None:
+        super().check()
+        if not os.path.lexists(self.root):
+            return
+        for d in self.campaign.datasets:
+            for rel in dict.fromkeys([d.name, *(task for task, _ in d.tasks())]):
+                path = self.root / rel
+                if os.path.lexists(path) and not self.owns_dir(rel):
+                    raise self.Error(f"'{path}' exists but pwfc did not write it (its {MANIFEST} does not list it), "
+                                     f"so pwfc will not write dataset '{d.name}' there: move it away or rename the "
+                                     "dataset.")
+
+    def products(self) -> list[str]:
+        """The listed files of the campaign's tables and figures (rebuilt by every run)."""
+        replicated = {d.name for d in self.campaign.datasets if d.replicas > 1}
+        return sorted(f for f in self.files if ("/" not in f and f not in (MANIFEST, "pwfc.log"))
+                      or (f.count("/") == 1 and f.endswith("/contrast.csv") and f.split("/")[0] in replicated))
+
+
+def load_manifest(folder: CampaignFolder) -> dict:
+    """A new manifest for ``folder.campaign``; with ``resume``, the runs the older manifest
+    marks complete, with the same config and their files in place, stay complete."""
+    fresh = new_manifest(folder.campaign)
+    manifest = folder.previous if folder.resume else None
+    if not manifest:
+        return fresh
     for name, entry in fresh["datasets"].items():
         old = manifest.get("datasets", {}).get(name)
         if old and old.get("status") == "complete" and old.get("config") == entry["config"] \
-                and (out / name / "dataset.json").exists():
+                and f"{name}/dataset.json" in folder.files and (folder.root / name / "dataset.json").exists():
             fresh["datasets"][name] = old
     fresh["stages_s"] = manifest.get("stages_s", {})
     return fresh
@@ -236,14 +291,19 @@ def make_client(workers: int | None, scheduler: str | None, n_tasks: int):
 
 
 def run_campaign(campaign: Campaign, out: Path, workers: int | None = None, scheduler: str | None = None,
-                 resume: bool = False, bars: Callable | None = None) -> dict:
-    """Run every dataset not yet complete, then the campaign's products; returns the manifest."""
+                 resume: bool = False, bars: Callable | None = None, overwrite: bool = False,
+                 labels: dict = CLI) -> dict:
+    """Run every dataset not yet complete, then the campaign's products; returns the manifest.
+    ``out`` is checked before anything is written (``CampaignFolder``)."""
     from distributed import as_completed
 
-    out.mkdir(parents=True, exist_ok=True)
-    with directory_lock(out), _log_to(out / "pwfc.log"):
-        manifest = load_manifest(out, campaign, resume)
-        _save(out, manifest)
+    out = Path(out)
+    folder = CampaignFolder(out, campaign, resume=resume, overwrite=overwrite, labels=labels)
+    folder.check()
+    folder.make()
+    with directory_lock(out), folder.writing(), _log_to(folder, out / "pwfc.log"):
+        manifest = folder.data = load_manifest(folder)
+        folder.save()
         tasks = [(task, cfg) for d in campaign.datasets for task, cfg in d.tasks()]
         todo = [(task, cfg) for task, cfg in tasks if manifest["datasets"][task]["status"] != "complete"]
         log.info("campaign %s: %d datasets (%d runs), %d runs to do", campaign.source, len(campaign.datasets),
@@ -253,28 +313,30 @@ def run_campaign(campaign: Campaign, out: Path, workers: int | None = None, sche
         if todo:
             client, cluster = make_client(workers, scheduler, len(todo))
             try:
-                _run_tasks(client, as_completed, todo, out, manifest, bars)
+                _run_tasks(client, as_completed, todo, folder, bars)
             finally:
                 client.close()
                 if cluster is not None:
                     cluster.close()
         manifest["stages_s"]["datasets"] = time.perf_counter() - t0
         t1 = time.perf_counter()
+        folder.remove(folder.products())  # the older tables and figures: none stays beside the new ones
         build_campaign_products(campaign, out, manifest)
         manifest["stages_s"]["campaign_products"] = time.perf_counter() - t1
-        _save(out, manifest)
+        folder.save()
         shutil.rmtree(out / ".work", ignore_errors=True)
     return manifest
 
 
-def _run_tasks(client, as_completed, todo: list[tuple[str, object]], out: Path, manifest: dict, bars) -> None:
+def _run_tasks(client, as_completed, todo: list[tuple[str, object]], folder: CampaignFolder, bars) -> None:
+    out, manifest = folder.root, folder.data
     futures = {}
     for task, cfg in todo:
         manifest["datasets"][task]["status"] = "running"
         fut = client.submit(run_dataset, cfg.model_dump(mode="json"), task, str(out), key=f"dataset-{task}",
                             retries=1, pure=False)
         futures[fut] = task
-    _save(out, manifest)
+    folder.save()
     progress = bars(todo) if bars else None
     pending = as_completed(list(futures))
     done = 0
@@ -295,6 +357,11 @@ def _run_tasks(client, as_completed, todo: list[tuple[str, object]], out: Path, 
                 log.error("dataset %s failed after a retry: %s\n%s", task, exc,
                           "".join(traceback.format_exception(exc)))
             else:
+                if "error" not in result:
+                    try:
+                        move_in(folder, task, result["files"])
+                    except UserError as exc:
+                        result = {"error": f"{type(exc).__name__}: {exc}"}
                 if "error" in result:
                     entry.update(status="failed", error=result["error"])
                     log.error("dataset %s failed: %s", task, result["error"])
@@ -302,19 +369,16 @@ def _run_tasks(client, as_completed, todo: list[tuple[str, object]], out: Path, 
                     entry.update(status="complete", timings=result["timings"], row=result["row"])
                     log.info("dataset %s complete in %.0f s", task, sum(result["timings"].values()))
             done += 1
-            _save(out, manifest)
+            folder.save()
             if progress:
                 progress.finish(task, entry["status"])
     if progress:
         progress.close()
 
 
-def _save(out: Path, manifest: dict) -> None:
-    atomic_write_json(out / "manifest.json", manifest)
-
-
 @contextmanager
-def _log_to(path: Path):
+def _log_to(folder: OutputFolder, path: Path):
+    folder.claim(path)  # listed before the file is opened
     handler = logging.FileHandler(path)
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     handler.setLevel(logging.INFO)

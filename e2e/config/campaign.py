@@ -2,7 +2,8 @@
 ``[[dataset]]`` entries, each overriding some sections for one ADI dataset.
 
     [[dataset]]
-    name = "ds2"                        # folder name of the dataset's outputs
+    name = "ds2"                        # folder name of the dataset's outputs (DIR/ds2; not a name
+                                        # the run uses for its own files, e.g. summary.csv)
     frames_per_controller = 10          # NIRC2 frames per controller
     seed = 12                           # optional; default: derived from the campaign seed
     replicas = 4                        # optional: the dataset under 4 independent seeds, combined
@@ -27,6 +28,8 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
+
+from pipelines.outputs import campaign_names
 
 from . import Config, config_from_dict
 from .base import ConfigError, apply_overrides, read_toml
@@ -94,12 +97,16 @@ def _dataset(base_dict: dict, base: Config, spec, index: int, source: str, seen:
     if not isinstance(spec, dict):
         raise ConfigError(f"{where} must be a table ([[dataset]]).")
     name = spec.get("name")
-    if not isinstance(name, str) or not _NAME.match(name):
-        raise ConfigError(f"{where}.name = {name!r} is invalid: give a short name of letters, digits, '_', '-' or '.'.")
+    if not isinstance(name, str) or not _NAME.fullmatch(name) or ".." in name:
+        raise ConfigError(f"{where}.name = {name!r} is invalid: give a short name of letters, digits, '_', '-' or '.' "
+                          "(not '..'), which names the dataset's folder.")
+    if name.lower() in campaign_names():
+        raise ConfigError(f"{where}.name = {name!r} is invalid: the run writes a file of its own under that name "
+                          f"({', '.join(sorted(campaign_names()))}).")
     where = f"{source}: dataset[{index}] '{name}'"
-    if name in seen:
+    if name.lower() in seen:  # one folder each, on case-insensitive file systems too
         raise ConfigError(f"{where}: the name is used by another dataset.")
-    seen.add(name)
+    seen.add(name.lower())
     for key, value in spec.items():
         if key not in DATASET_KEYS | DATASET_SECTIONS:
             raise ConfigError(f"{where}: unknown key '{key}' (a dataset takes name, frames_per_controller, seed, replicas "
