@@ -74,7 +74,7 @@ def main() -> None:
             continue
         run = out / name
         cmd = [sys.executable, "-m", "e2e.cli", "simulate", str(ROOT / "configs" / "keck_pywfs.toml"), "--out", str(run),
-               "--seconds", str(frames / 1000), "--predictor"]
+               "--overwrite", "--seconds", str(frames / 1000), "--predictor"]
         for o in overrides:
             cmd += ["--set", o]
         proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PWFC_PROGRESS": ""})

@@ -11,7 +11,9 @@
 >>> manifest = e2e.run_campaign("configs/quickstart.toml", "runs/quickstart", workers=1)
 
 Every function checks its input as the CLI does: a bad value raises
-:class:`e2e.config.ConfigError` with one sentence naming it.
+:class:`e2e.config.ConfigError` with one sentence naming it, an output folder pwfc may not
+write into :class:`e2e.errors.FolderError` (``pipelines.outputs``: pwfc never deletes or
+overwrites a file it did not write).
 """
 from __future__ import annotations
 
@@ -145,7 +147,7 @@ def simulate(cfg: Config, seconds: float | None = None, predictor: bool = False,
 
 
 def observe(cfg: Config, out: str | Path, raw: bool = False,
-            progress: Callable[[int], None] | None = None) -> dict:
+            progress: Callable[[int], None] | None = None, overwrite: bool = False, _labels: dict | None = None) -> dict:
     """Observe one ADI dataset into ``out``, as ``pwfc observe``: the integrator's and the
     predictor's NIRC2 cubes, angles, telemetry, PSFs (docs/FORMATS.md).
 
@@ -154,31 +156,38 @@ def observe(cfg: Config, out: str | Path, raw: bool = False,
     cfg : Config
         With ``[predictor]`` and ``[observation]``.
     out : str or Path
-        Output folder (created).
+        Output folder: new or empty (created), or the output of an earlier ``observe`` with
+        ``overwrite``; anything else raises :class:`e2e.errors.FolderError` before any work.
     raw : bool
         Also write one NIRC2 raw file per frame, ``raw/n0001.fits``... (pyKLIP reads them).
     progress : callable, optional
         Called with the number of AO frames done since the last call.
+    overwrite : bool
+        Replace an earlier ``observe`` output in ``out``: the files its ``manifest.json``
+        lists are removed first (none of them stays beside the new ones), no other file.
 
     Returns
     -------
     dict
-        The dataset's summary (also ``out/summary.json``).
+        The dataset's summary (also ``out/summary.json``; ``out/manifest.json`` lists the files).
     """
-    from .commands import prepare_out_dir
+    from pipelines.outputs import API
+
+    from .io import OutputFolder
     from .observation import observe as _observe
 
-    out = prepare_out_dir(out)
-    summary = _observe(cfg, out, progress)
-    if raw:
-        from .nirc2_raw import write_raw
+    folder = OutputFolder(out, "observe", overwrite=overwrite, labels=_labels or API)
+    with folder.writing():
+        summary = _observe(cfg, folder.root, progress)
+        if raw:
+            from .nirc2_raw import write_raw
 
-        write_raw(out, cfg)
+            write_raw(folder.root, cfg)
     return summary
 
 
 def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, resume: bool = False,
-                 overrides: list[str] | tuple[str, ...] = (), **settings) -> dict:
+                 overrides: list[str] | tuple[str, ...] = (), overwrite: bool = False, **settings) -> dict:
     """Run an observing campaign, as ``pwfc run``: every ``[[dataset]]`` (and replica) as a
     Dask task, then ``summary.csv``, each dataset's ``contrast.csv`` and the figures.
 
@@ -187,13 +196,18 @@ def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, 
     path : str or Path
         A campaign TOML file (with ``[[dataset]]`` entries).
     out : str or Path
-        Output folder (docs/FORMATS.md, "A campaign").
+        Output folder (docs/FORMATS.md, "A campaign"): new or empty, or a campaign of pwfc's
+        with ``resume`` or ``overwrite``; anything else raises :class:`e2e.errors.FolderError`
+        before any work.
     workers : int, optional
         Local Dask worker processes (default: the cores).
     resume : bool
         Keep the runs a previous, interrupted call completed.
     overrides, **settings
         As :func:`load_config`, applied to the shared system.
+    overwrite : bool
+        Replace an earlier campaign in ``out``: the files its ``manifest.json`` lists are
+        removed first, no other file.
 
     Returns
     -------
@@ -203,5 +217,7 @@ def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, 
     from .campaign import run_campaign as _run_campaign
     from .config.campaign import load_campaign
 
+    from pipelines.outputs import API
+
     campaign = load_campaign(path, overrides, settings)
-    return _run_campaign(campaign, Path(out), workers=workers, resume=resume)
+    return _run_campaign(campaign, Path(out), workers=workers, resume=resume, overwrite=overwrite, labels=API)

@@ -2,14 +2,13 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
 
 from .config import config_warnings, load_config
 from .errors import UserError
-from .io import atomic_write_json
+from .io import OutputFolder, atomic_write_json
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,30 +28,12 @@ def progress_bar(total: int, desc: str, position: int = 0, leave: bool = True):
                 dynamic_ncols=True, mininterval=0.5)
 
 
-def check_out_dir(out: str | Path) -> None:
-    """That ``out`` can be created or written, without creating it (so a failed run leaves nothing)."""
-    out = Path(out)
-    if out.exists():
-        if not out.is_dir():
-            raise UserError(f"--out '{out}' exists and is not a directory.")
-        if not os.access(out, os.W_OK | os.X_OK):
-            raise UserError(f"--out '{out}' is not writable.")
-        return
-    parent = next(p for p in out.absolute().parents if p.exists())
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise UserError(f"cannot create the output folder '{out}': '{parent}' is not a writable directory.")
-
-
-def prepare_out_dir(out: str | Path) -> Path:
-    """Create the output folder; a path that is a file is a user error."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out '{out}' exists and is not a directory.")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"cannot create the output folder '{out}': {exc.strerror}.") from None
-    return out
+def output_folder(args, command: str):
+    """The ``--out`` folder of a command (``pipelines.outputs``), checked before any work, so a
+    folder pwfc may not write into stops it at once and nothing is written."""
+    folder = OutputFolder(args.out, command, overwrite=args.overwrite)
+    folder.check()
+    return folder
 
 
 def warn(configs) -> None:
@@ -94,13 +75,14 @@ def cmd_simulate(args) -> int:
     cfg = load_system(args)
     seconds = cfg.loop.seconds if args.seconds is None else args.seconds
     check_seconds(seconds, f"--seconds {seconds}")
-    check_out_dir(args.out)  # before the run, so a bad --out does not waste it
+    folder = output_folder(args, "simulate")  # before the run, so a bad --out does not waste it
     n_frames = int(round(seconds * cfg.wfs.frame_rate_hz))
     with progress_bar(n_frames, "simulate") as bar:
         result = simulate(cfg, seconds, predictor=args.predictor, progress=bar.update)
-    out = prepare_out_dir(args.out)
-    result.telemetry.write(out / "telemetry.fits")
-    atomic_write_json(out / "summary.json", result.summary)
+    out = folder.root
+    with folder.writing():
+        result.telemetry.write(out / "telemetry.fits")
+        atomic_write_json(out / "summary.json", result.summary)
     s = result.summary
     print(f"{s['n_frames']} frames ({s['seconds']:g} s) at {s['frames_per_second']:.0f} frames/s; "
           f"median CL_filt {s['cl_filt_nm_median']:.1f} nm, CL_full {s['cl_full_nm_median']:.1f} nm, "
@@ -118,13 +100,15 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_observe(args) -> int:
+    from pipelines.outputs import CLI
+
     from .api import observe
     from .observation import total_ao_frames
 
     cfg = load_system(args)
-    out = prepare_out_dir(args.out)
+    out = Path(args.out)
     with progress_bar(total_ao_frames(cfg), "observe") as bar:
-        s = observe(cfg, out, raw=args.raw, progress=bar.update)
+        s = observe(cfg, out, raw=args.raw, progress=bar.update, overwrite=args.overwrite, _labels=CLI)
     r = s["ratios"]
     print(f"{s['n_frames']['integrator']} + {s['n_frames']['predictor']} frames in {s['band']} "
           f"({s['rotation_deg']['integrator']:.1f} + {s['rotation_deg']['predictor']:.1f} deg of rotation) in "
@@ -176,9 +160,10 @@ def cmd_run(args) -> int:
     warn([d.config for d in campaign.datasets])
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers {args.workers} must be at least 1.")
-    out = prepare_out_dir(args.out or Path("runs") / Path(args.config).stem)
+    out = Path(args.out or Path("runs") / Path(args.config).stem)
     t0 = time.perf_counter()
-    manifest = run_campaign(campaign, out, args.workers, args.scheduler, args.resume, CampaignBars)
+    manifest = run_campaign(campaign, out, args.workers, args.scheduler, args.resume, CampaignBars,
+                            overwrite=args.overwrite)
     wall = time.perf_counter() - t0
     from pipelines.campaign import headline
     failed = [n for n, d in manifest["datasets"].items() if d["status"] != "complete"]
@@ -193,6 +178,13 @@ def cmd_run(args) -> int:
     return 0
 
 
+def add_overwrite_argument(parser, command: str) -> None:
+    """``--overwrite``: the one way (with ``run --resume``) into a folder pwfc already wrote."""
+    parser.add_argument("--overwrite", action="store_true",
+                        help=f"replace the output of an earlier pwfc {command} in --out: only the files its "
+                             "manifest.json lists are removed, any other file stays")
+
+
 def register(sub) -> None:
     p = sub.add_parser("validate", help="check a config; exit 0 if valid, 2 if not")
     add_config_arguments(p)
@@ -200,25 +192,30 @@ def register(sub) -> None:
 
     p = sub.add_parser("simulate", help="run the closed loop and write its telemetry")
     add_config_arguments(p)
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, help="output folder: new, empty, or (with --overwrite) its own")
     p.add_argument("--seconds", type=float, default=None, help="simulated time (s), default loop.seconds")
     p.add_argument("--predictor", action="store_true",
                    help="run [controller] while [predictor] trains on its POL, then swap to [predictor]")
+    add_overwrite_argument(p, "simulate")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("run", help="an observing campaign: every [[dataset]], then tables and figures")
     add_config_arguments(p)
-    p.add_argument("--out", default=None, help="output folder (default runs/CONFIG_NAME)")
+    p.add_argument("--out", default=None, help="output folder: new, empty, or (with --resume or --overwrite) "
+                   "its own (default runs/CONFIG_NAME)")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--workers", type=int, default=None, help="local Dask worker processes (default: cores)")
     group.add_argument("--scheduler", default=None, metavar="ADDRESS",
                        help="an existing Dask scheduler, e.g. tcp://host:8786")
-    p.add_argument("--resume", action="store_true", help="continue a campaign, skipping completed datasets")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue a campaign, skipping completed datasets")
+    add_overwrite_argument(again, "run")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("observe", help="one ADI dataset: integrator half, swap, predictor half (NIRC2 cubes)")
     add_config_arguments(p)
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, help="output folder: new, empty, or (with --overwrite) its own")
     p.add_argument("--raw", action="store_true",
                    help="also write one NIRC2 raw file per frame, raw/n0001.fits... (pyKLIP reads them)")
+    add_overwrite_argument(p, "observe")
     p.set_defaults(func=cmd_observe)

@@ -13,6 +13,7 @@ import numpy as np
 from typing import TYPE_CHECKING
 
 from .errors import PipelineInputError
+from .outputs import CLI, OutputFolder
 
 if TYPE_CHECKING:  # annotations only
     from . import contrast, process
@@ -51,7 +52,9 @@ def _add_contrast(subparsers) -> None:
     p.add_argument("--transmission", help="vortex transmission FITS (2, n): sep [px], T")
     p.add_argument("--wavelength", type=float, help="wavelength [m] (gives lambda/D)")
     p.add_argument("--diameter", type=float, help="telescope diameter [m] (gives lambda/D)")
-    p.add_argument("--out", default=".", help="output directory (default: .)")
+    p.add_argument("--out", default="contrast",
+                   help="output directory: new, empty, or (with --overwrite) its own (default: ./contrast)")
+    _add_overwrite(p, "contrast")
     p.add_argument("--sigma", type=float, default=5.0, help="threshold in Gaussian sigma [5]")
     p.add_argument("--nbranch", type=int, default=4, help="fake-companion branches (azimuths) [4]")
     p.add_argument("--fc-snr", type=float, default=10.0,
@@ -74,10 +77,17 @@ def _add_report(subparsers) -> None:
         description="Contrast curves and gain, Table-1 ratios, histograms, time series, PSDs, "
                     "seeing vs CL_filt and Strehl of a dataset laid out as in docs/FORMATS.md.")
     p.add_argument("dir", help="dataset directory (integrator/, predictor/, psf.fits, ...)")
-    p.add_argument("--out", help="output directory (default: DIR/report)")
+    p.add_argument("--out", help="output directory: new, empty, or (with --overwrite) its own (default: DIR/report)")
+    _add_overwrite(p, "report")
     p.add_argument("--nbranch", type=int, default=4, help="fake-companion branches (azimuths) [4]")
     p.add_argument("--nproc", type=int, default=1, help="processes for VIP [1]")
     p.set_defaults(func=run_report)
+
+
+def _add_overwrite(p, command: str) -> None:
+    p.add_argument("--overwrite", action="store_true",
+                   help=f"replace the output of an earlier pwfc {command} in --out: only the files its "
+                        "manifest.json lists are removed, any other file stays")
 
 
 # --------------------------------------------------------------------------------------------
@@ -127,28 +137,39 @@ def run_contrast(args) -> int:
     """Handler of ``pwfc contrast``: writes contrast.csv, final frame(s) and figures."""
     from . import figures, io, process
     mode = _mode(args)
+    folder = OutputFolder(args.out, "contrast", overwrite=args.overwrite)
+    folder.check()  # before the work, so a folder pwfc may not write into does not waste it
     psf = io.read_psf(args.psf)
     trans = io.read_transmission(args.transmission) if args.transmission else None
     settings = _settings(args, psf)
-    out = Path(args.out)
+    out = folder.root
     if mode == "single":
         cube, angles = io.read_cube(args.cube), io.read_angles(args.angles)
         curve = process.process_single(cube, angles, psf, settings, trans)
-        io.write_csv(out / "contrast.csv", process.single_columns(curve))
-        io.write_fits(out / "final_frame.fits", curve.final_frame, {"PIXSCALE": args.pxscale})
-        sep, xlabel, per_unit = _sep_axis(curve)
-        figures.contrast_curves({Path(args.cube).stem: (sep, curve.contrast_student)},
-                                out / "contrast", xlabel=xlabel, arcsec_per_unit=per_unit)
+        with folder.writing():
+            io.write_csv(out / "contrast.csv", process.single_columns(curve))
+            io.write_fits(out / "final_frame.fits", curve.final_frame, {"PIXSCALE": args.pxscale})
+            sep, xlabel, per_unit = _sep_axis(curve)
+            figures.contrast_curves({Path(args.cube).stem: (sep, curve.contrast_student)},
+                                    out / "contrast", xlabel=xlabel, arcsec_per_unit=per_unit)
         print(f"pwfc contrast: wrote {out / 'contrast.csv'}, final_frame.fits, contrast.png")
         return 0
     cubes = [io.read_cube(args.cube_int), io.read_cube(args.cube_pred)]
     angles = [io.read_angles(args.angles_int), io.read_angles(args.angles_pred)]
     pair = process.process_pair(cubes[0], angles[0], cubes[1], angles[1], psf, settings, trans,
                                 match=not args.no_match_rotation)
+    with folder.writing():
+        _write_pair(folder.root, pair, settings, args.pxscale)
+    print(f"pwfc contrast: wrote {out / 'contrast.csv'}, final frames, contrast.png, contrast_gain.png")
+    print(gain_lines(process.gain_summary(pair)))
+    return 0
+
+
+def _write_pair(out: Path, pair: process.PairResult, settings: process.ContrastSettings, pxscale: float) -> None:
+    from . import figures, io, process
     io.write_csv(out / "contrast.csv", process.pair_columns(pair))
     for name, curve in (("integrator", pair.integrator), ("predictor", pair.predictor)):
-        io.write_fits(out / f"final_frame_{name}.fits", curve.final_frame,
-                      {"PIXSCALE": args.pxscale})
+        io.write_fits(out / f"final_frame_{name}.fits", curve.final_frame, {"PIXSCALE": pxscale})
     io.write_json(out / "gain.json", process.pair_summary(pair, settings))
     sep, xlabel, per_unit = _sep_axis(pair.integrator)
     figures.contrast_curves({"integrator": (sep, pair.integrator.contrast_student),
@@ -158,9 +179,6 @@ def run_contrast(args) -> int:
     figures.contrast_gain(sep, {label: pair.gain}, out / "contrast_gain",
                           xlabel=xlabel, mark_at=3.0 if settings.lod_px else None,
                           arcsec_per_unit=per_unit, bands={label: pair.gain_band(0.68)})
-    print(f"pwfc contrast: wrote {out / 'contrast.csv'}, final frames, contrast.png, contrast_gain.png")
-    print(gain_lines(process.gain_summary(pair)))
-    return 0
 
 
 def gain_lines(g: dict) -> str:
@@ -185,7 +203,8 @@ def run_report(args) -> int:
     """Handler of ``pwfc report DIR``."""
     from .report import build_report
 
-    result = build_report(args.dir, args.out, nbranch=args.nbranch, nproc=args.nproc)
+    result = build_report(args.dir, args.out, overwrite=args.overwrite, _labels=CLI, nbranch=args.nbranch,
+                          nproc=args.nproc)
     print(f"pwfc report: wrote {result['outputs']}")
     print(gain_lines(result))
     return 0

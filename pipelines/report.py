@@ -10,7 +10,8 @@ The dataset is laid out as in ``docs/FORMATS.md`` (``integrator/`` and ``predict
 * ``report.json``: headline numbers, frames kept, rotation, settings, Strehl ratios;
 * ``final_frame_integrator.fits``, ``final_frame_predictor.fits``;
 * ``figures/*.png|pdf``: contrast curves, gain, noise curves, images, RMS histograms and time
-  series, PSDs, seeing against CL_filt, Strehl histograms (those whose inputs exist).
+  series, PSDs, seeing against CL_filt, Strehl histograms (those whose inputs exist);
+* ``manifest.json``: the files written (``pipelines.outputs``).
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ import numpy as np
 
 from . import contrast, figures, io, process, telemetry, uncertainty
 from .errors import PipelineInputError
+from .outputs import API, OutputFolder
 
 log = logging.getLogger(__name__)
 
@@ -46,24 +48,29 @@ def settings_from_summary(summary: dict, psf: np.ndarray, **overrides) -> proces
                                     lod_px=float(lod) if lod else None, **overrides)
 
 
-def build_report(directory: str | Path, out: str | Path | None = None, **overrides) -> dict:
+def build_report(directory: str | Path, out: str | Path | None = None, *, overwrite: bool = False,
+                 _labels: dict | None = None, **overrides) -> dict:
     """Rebuild every table and figure of the dataset in ``directory``; return the headlines.
 
+    ``out`` (default ``directory/report``) must be new, empty, or an earlier report with
+    ``overwrite`` (whose listed files are removed first, no other file: ``pipelines.outputs``);
     ``overrides`` are :class:`~pipelines.process.ContrastSettings` fields (e.g. ``nbranch``).
     """
     root, psf, summary, settings = _read_dataset(directory, overrides)
     out = Path(out) if out else root / "report"
-    figdir = out / "figures"
-    result = {"dataset": str(root), "outputs": str(out)}
-    pair = _contrast(root, out, figdir, psf, settings)
-    result.update(process.pair_summary(pair, settings))
-    tele = _read_telemetry(root)
-    if tele:
-        frames = summary.get("n_frames") or {}
-        blocks = min(frames.values()) if frames else DEFAULT_BLOCKS
-        result["table1"] = _telemetry(tele, out, figdir, pair.gain_3lod, int(blocks))
-    result["strehl"] = _strehl(root, figdir, tele)
-    io.write_json(out / "report.json", result)
+    folder = OutputFolder(out, "report", overwrite=overwrite, labels=_labels or API)
+    with folder.writing():
+        figdir = out / "figures"
+        result = {"dataset": str(root), "outputs": str(out)}
+        pair = _contrast(root, out, figdir, psf, settings)
+        result.update(process.pair_summary(pair, settings))
+        tele = _read_telemetry(root)
+        if tele:
+            frames = summary.get("n_frames") or {}
+            blocks = min(frames.values()) if frames else DEFAULT_BLOCKS
+            result["table1"] = _telemetry(tele, out, figdir, pair.gain_3lod, int(blocks))
+        result["strehl"] = _strehl(root, figdir, tele)
+        io.write_json(out / "report.json", result)
     return result
 
 
