@@ -53,8 +53,9 @@ CACHE_ENV = "PWFC_CACHE"
 
 
 def cache_dir() -> Path:
-    """Folder of the calibration cache: ``$PWFC_CACHE`` or ``~/.cache/pwfc``."""
-    return Path(os.environ.get(CACHE_ENV, Path.home() / ".cache" / "pwfc"))
+    """Folder of the calibration cache: ``$PWFC_CACHE`` or ``~/.cache/pwfc`` (an empty
+    ``$PWFC_CACHE`` is unset: never the current directory)."""
+    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "pwfc")
 
 
 def zernike_modes(pupil_grid: hcipy.Grid, num_modes: int, diameter_m: float) -> np.ndarray:
