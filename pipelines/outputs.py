@@ -124,7 +124,7 @@ class OutputFolder(Recorder):
 
     ``resumable``: the command continues its own output with ``resume``; then the files of the
     older manifest stay listed and in place. ``scratch``: entries of the folder that are the
-    command's own bookkeeping (a lock, a work folder) and do not make it someone else's."""
+    command's own bookkeeping (``pwfc run``'s lock file) and do not make it someone else's."""
 
     def __init__(self, path: str | os.PathLike, command: str, *, overwrite: bool = False, resume: bool = False,
                  resumable: bool = False, scratch: Iterable[str] = (), labels: dict = CLI):
