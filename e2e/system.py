@@ -77,7 +77,7 @@ def build_system(cfg: Config, reference_opd_m: np.ndarray | None = None) -> AOSy
     dm = DeformableMirror(cfg.dm, grid, aperture)
     wfs = PyramidWFS(cfg.wfs, grid, aperture)
     cal = calibrate(wfs, dm, grid, KECK_DIAMETER_M, cfg.calibration, reference_opd_m,
-                    _calibration_key_parts(cfg, reference_opd_m))
+                    _calibration_key_parts(cfg, reference_opd_m), aperture)
     cm = cal.command_matrix(cfg.controller)
     pistons = segment_piston_opd(grid, cfg.telescope.segment_piston_rms_nm, rng_for(cfg.seed, "segments"))
     return AOSystem(cfg, grid, aperture, support, dm, wfs, cal, cm, np.asarray(pistons)[support])

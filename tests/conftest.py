@@ -1,5 +1,5 @@
 """Shared fixtures: a private calibration cache, tiny system configs that run in seconds, small
-science cameras."""
+science cameras; the ``slow`` marker (skipped unless ``--runslow``, as HCIPy's tests do)."""
 from __future__ import annotations
 
 import copy
@@ -8,17 +8,35 @@ import numpy as np
 import pytest
 
 # A small but complete system: 32-px pupil, 16-px PyWFS, 9 x 9 DM (pitch scaled so 9 actuators
-# span the pupil as 21 do at Keck), 40 calibrated Zernike modes.
+# span the pupil as 21 do at Keck), 40 calibrated KL modes (of the 68 the DM makes on the pupil).
 TINY = {
     "seed": 3,
     "telescope": {"pupil_pixels": 32},
     "atmosphere": {"r0_m": 0.2},
     "wfs": {"pixels_across_pupil": 16, "guide_star_mag_h": 5.0, "modulation_steps": 12},  # 12: fast (warns)
     "dm": {"actuators_across": 9, "pitch_m": 0.56 * 21 / 9},
-    "calibration": {"calibrated_modes": 40, "rcond": 0.1},  # 0.1: the optimum at 12 modulation points
+    "calibration": {"calibrated_modes": 40},  # the basis's own rcond (KL: no truncation, condition number 4.5)
     "controller": {"num_modes": 30, "gain": 0.4, "leak": 0.99},
     "loop": {"seconds": 0.2, "settle_s": 0.02},
 }
+
+
+def pytest_addoption(parser):
+    parser.addoption("--runslow", action="store_true", default=False,
+                     help="also run the tests marked slow (full-size calibrations, minutes)")
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: a full-size test of minutes, run with --runslow")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--runslow"):
+        return
+    skip = pytest.mark.skip(reason="slow: run with --runslow")
+    for item in items:
+        if item.get_closest_marker("slow") is not None:
+            item.add_marker(skip)
 
 
 def tiny_dict(**sections) -> dict:

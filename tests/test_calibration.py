@@ -1,5 +1,7 @@
-"""Calibration as on the Keck RTC: reconstruction, Fourier modal gains, mode filter, cache; and
-the reference system's Strehl on a bright star."""
+"""Calibration as on the Keck RTC: the KL basis (orthonormal on the pupil, ordered by spatial
+frequency, every controlled mode at its loop gain), the Zernike basis of earlier versions,
+reconstruction, Fourier modal gains, mode filter, cache; and the reference system's Strehl on a
+bright star."""
 import numpy as np
 import pytest
 
@@ -14,6 +16,101 @@ from e2e.system import build_system
 @pytest.fixture(scope="module")
 def tiny_system():
     return build_system(config_from_dict(tiny_dict()))
+
+
+# the tiny system with as many modes asked as it has actuators (69): 68 KL modes exist; 69
+# Zernikes on 69 actuators make the IM ill-conditioned as 350 do on the reference system
+FULL = dict(calibration={"calibrated_modes": 69}, controller={"num_modes": 60})
+
+
+@pytest.fixture(scope="module")
+def full_kl():
+    return build_system(config_from_dict(tiny_dict(**FULL)))
+
+
+def _weighted(system):
+    """The DM OPD of every mode (n_pix, n_modes), nm per nm, and the pupil weights (sum 1)."""
+    cal, dm = system.calibration, system.dm
+    shapes = dm.influence.astype(float) @ cal.m2c * dm.volts_to_opd_m * 1e9
+    return shapes, system.aperture / system.aperture.sum()
+
+
+@pytest.mark.parametrize("ho_gain", [0.0, 0.4])
+@pytest.mark.parametrize("cutoff_lod", [3.0, 5.0])
+def test_kl_basis_controls_every_controlled_mode_at_its_gain(full_kl, ho_gain, cutoff_lod):
+    """Every eigenvalue of the controlled block of pinv(IM) IM (the first 60 modes of nonzero gain)
+    is within [0.95, 1.05] (measured 1 to 1e-14: the KL IM's condition number is 5, nothing is
+    truncated). The Zernike basis on the same system does not: 69 Zernikes on 69 actuators,
+    condition number 1e4, rcond 0.05 leaves directions at 0.04 of their gain at CoF 5."""
+    ctrl = full_kl.config.controller.model_copy(update=dict(ho_gain=ho_gain, cutoff_lod=cutoff_lod))
+    gains = full_kl.calibration.controlled_mode_gains(ctrl)
+    assert gains.size == (60 if ho_gain else np.sum(full_kl.calibration.mode_frequency_lod[:60] <= cutoff_lod))
+    assert gains.min() >= 0.95 and gains.max() <= 1.05, (gains.min(), gains.max())
+    if cutoff_lod == 5.0 and ho_gain == 0.0:
+        zernike = build_system(config_from_dict(tiny_dict(**{**FULL, "calibration": {"calibrated_modes": 69,
+                                                                                      "basis": "zernike"}})))
+        assert zernike.calibration.controlled_mode_gains(ctrl).min() < 0.5
+
+
+def test_kl_modes_exist_up_to_actuators_minus_piston(full_kl):
+    """69 modes asked of 69 actuators: the 68 that exist (piston removed) are calibrated, and the
+    controller's 60 are the first of them; the summary's numbers say so."""
+    from e2e.stability import integrator_stability
+
+    cal = full_kl.calibration
+    assert full_kl.dm.num_actuators == 69 and cal.num_modes == 68 and cal.im.shape[1] == 68
+    stats = integrator_stability(cal, full_kl.config.controller, 1.7)
+    assert stats["calibrated_modes"] == 68 and stats["calibration_basis"] == "kl"
+    many = full_kl.config.controller.model_copy(update=dict(num_modes=69, ho_gain=0.4))
+    assert cal.controlled_modes(many).size == 68
+    cm, full = cal.command_matrix(many, modal_gains=False), cal.cm_full
+    assert np.abs(cm - full).max() <= 1e-6 * np.abs(full).max()
+
+
+def test_kl_modes_are_orthonormal_on_the_pupil_without_piston(full_kl):
+    """Unit RMS and uncorrelated over the Keck pupil (aperture weights: segments, gaps, spiders),
+    zero mean; the DM makes each of them (the OPD is the DM's)."""
+    shapes, w = _weighted(full_kl)
+    gram = shapes.T @ (w[:, None] * shapes)
+    np.testing.assert_allclose(gram, np.eye(68), atol=1e-5)  # float32 influence functions
+    assert np.abs(w @ shapes).max() < 1e-5
+
+
+def test_kl_modes_are_ordered_by_spatial_frequency(full_kl):
+    """Tip and tilt first, then the KL modes by decreasing turbulence variance (exactly, by
+    construction) = increasing spatial frequency: the median of each mode's power spectrum never
+    falls more than 0.75 lambda/D below that of an earlier mode (measured 0.55) and its means over
+    blocks of 8 modes increase."""
+    cal = full_kl.calibration
+    var = cal.mode_variance
+    assert np.all(np.diff(var[2:]) <= 1e-12) and var[:2].min() >= var[2]
+    f = cal.mode_frequency_lod
+    assert f[0] == pytest.approx(f[1], abs=0.05) and f[0] < 1.2  # tip, tilt: about 1 lambda/D
+    assert np.max(np.maximum.accumulate(f) - f) < 0.75
+    blocks = f[:64].reshape(8, 8).mean(axis=1)
+    assert np.all(np.diff(blocks) > 0)
+
+
+def test_zernike_basis_reproduces_the_old_interaction_matrix():
+    """calibration.basis = "zernike" is the calibration of earlier versions: the tiny system's IM,
+    M2C and mode frequencies equal those of the code before the KL basis (numbers of commit
+    b0183f5, to 1e-6)."""
+    cal = build_system(config_from_dict(tiny_dict(calibration={"basis": "zernike"}))).calibration
+    im = cal.im
+    sv = np.linalg.svd(im, compute_uv=False)
+    np.testing.assert_allclose([np.linalg.norm(im), sv[0], sv[-1]],
+                               [0.12816365561324217, 0.03405282847723395, 0.009271754986332443], rtol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(im, axis=0)[[0, 1, 10, 39]],
+                               [0.0115964203, 0.0112819574, 0.0203750897, 0.0276118256], rtol=1e-6)
+    np.testing.assert_allclose(im[[0, 100, 300]][:, [0, 5, 20]],
+                               [[-3.5897315684e-05, 2.9266811907e-07, -2.3169908673e-05],
+                                [-7.4257154483e-04, -1.9103572413e-04, 1.4158661943e-03],
+                                [-4.0548852667e-06, 1.6603014956e-04, -5.0451006973e-04]], rtol=1e-5, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(cal.m2c, axis=0)[[0, 1, 10, 39]],
+                               [0.0111207378, 0.0111207378, 0.0151177083, 0.0178174226], rtol=1e-6)
+    np.testing.assert_allclose(cal.mode_frequency_lod[[0, 1, 10, 39]], [1.0, 1.0, 2.2638462845, 4.6703854231],
+                               rtol=1e-6)
+    assert cal.basis == "zernike" and cal.mode_variance is None
 
 
 def test_keck_layout_has_349_actuators():
@@ -64,6 +161,12 @@ def test_calibration_is_cached_by_config(tiny_system):
     np.testing.assert_array_equal(again.calibration.im, tiny_system.calibration.im)
     other = build_system(config_from_dict(tiny_dict(calibration={"poke_nm": 5.0})))
     assert other.calibration.key != key
+    zernike = build_system(config_from_dict(tiny_dict(calibration={"basis": "zernike"})))
+    assert zernike.calibration.key != key and zernike.calibration.basis == "zernike"
+    again = build_system(config_from_dict(tiny_dict(calibration={"basis": "zernike"})))  # from the cache
+    assert again.calibration.basis == "zernike" and again.calibration.mode_variance is None
+    np.testing.assert_array_equal(tiny_system.calibration.mode_variance,
+                                  build_system(config_from_dict(tiny_dict())).calibration.mode_variance)
     # the guide star's brightness does not change a noise-free calibration
     bright = build_system(config_from_dict(tiny_dict(wfs={"guide_star_mag_h": 3.0})))
     assert bright.calibration.key == key

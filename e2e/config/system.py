@@ -189,20 +189,52 @@ class DMConfig(Section):
 
 
 class CalibrationConfig(Section):
-    """Push-pull interaction matrix on Zernike modes, as the Keck RTC calibrates."""
+    """Push-pull interaction matrix on a modal basis: KL modes of the Keck pupil (default) or the
+    Zernike modes on the circle that the Keck RTC calibrates (e2e/calibration.py)."""
 
+    basis: Literal["kl", "zernike"] = Field("kl", description=(
+        "'kl': Karhunen-Loeve modes of von Karman turbulence made by the DM on the real Keck pupil "
+        "(segmented, obscured), orthonormal on it, piston removed, tip and tilt first, then by "
+        "decreasing turbulence variance = increasing spatial frequency, built as OOPAO's "
+        "compute_KL_basis; well conditioned (IM condition number 15). 'zernike': Zernike modes on the "
+        "circular 10.95 m aperture fitted by the DM, the calibration of earlier versions (IM condition "
+        "number 1.1e4, truncated by rcond)"))
     calibrated_modes: int = Field(350, ge=3, le=2000, description=(
-        "Zernike modes calibrated, tip first (paper: up to 350), defined on the circular 10.95 m aperture"))
+        "modes calibrated, tip first (paper: up to 350 Zernikes). KL: at most the modes the DM makes on "
+        "the pupil, actuators - 1 minus those below kl_threshold (301 on the reference system); more are "
+        "clamped to what exists (logged, and summary.json reports calibrated_modes)"))
     poke_nm: float = Field(10.0, gt=0, le=1000, description="RMS OPD of each push and pull (nm)")
-    rcond: float = Field(0.05, gt=0, lt=1, description=(
-        "singular values below rcond x the largest are dropped when inverting the interaction matrix. "
-        "Zernikes defined on the circle but sensed on the hexagonal, obscured Keck pupil make the "
-        "350-mode matrix ill-conditioned (condition number ~1e4). On the reference system (32 "
-        "modulation points, 1 s, the default turbulence) 0.01 does not close the loop and 0.02, 0.03, "
-        "0.05, 0.07, 0.1 give H Strehl 0.76, 0.77, 0.80, 0.79, 0.001 at H = 5 (0.74, 0.76, 0.79, 0.78 at "
-        "H = 8): 0.05, the optimum, away from the cliff near 0.1. With 12 points, 0.1 was the optimum "
-        "(README). Our choice, not Keck's"))
+    rcond: float | None = Field(None, gt=0, lt=1, description=(
+        "singular values below rcond x the largest are dropped when inverting the interaction matrix; "
+        "unset: the basis's own, 1e-3 for 'kl' and 0.05 for 'zernike' (effective_rcond). Zernike: modes "
+        "defined on the circle but sensed on the hexagonal, obscured Keck pupil make the 350-mode matrix "
+        "ill-conditioned (condition number 1.1e4). On the reference system (32 modulation points, 1 s, the "
+        "default turbulence of that version) 0.01 does not close the loop and 0.02, 0.03, 0.05, 0.07, 0.1 "
+        "gave H Strehl 0.76, 0.77, 0.80, 0.79, 0.001 at H = 5 (0.74, 0.76, 0.79, 0.78 at H = 8): 0.05, the "
+        "optimum, away from the cliff near 0.1; with 12 points 0.1 was the optimum. KL: the IM is well conditioned (condition number 15; its smallest singular values, 0.068 of the largest, are tip and tilt), so every rcond below 0.068 gives the same pinv and 1e-3 truncates nothing; on the reference system (0.5 s, H = 5) it gives H Strehl 0.88, rcond 0.1 (which drops tip and tilt) 0.48, and the Zernike basis at 0.05 0.80 (docs/SOURCES.md). "
+        "Our choice, not Keck's"))
+    kl_outer_scale_m: float = Field(20.0, gt=0, le=1e4, description=(
+        "von Karman outer scale (m) of the turbulence whose covariance the KL modes diagonalise; 20 m: "
+        "KAON 303 / hcipy, as atmosphere.outer_scale_m (the basis is calibrated once, not per night)"))
+    kl_threshold: float = Field(1e-3, gt=0, lt=1, description=(
+        "KL seed basis: DM shapes whose pupil energy (eigenvalue of the influence functions' cross "
+        "products over the pupil) is below kl_threshold x the largest are modes the DM cannot make and "
+        "are left out. 1e-3: OOPAO's default lim (compute_KL_basis); it keeps 301 of the 348 on the "
+        "reference system (61 of the 349 actuators have less than 10 % of their influence in the pupil)"))
     cache: bool = Field(True, description="cache the calibration on disk, keyed by the config that made it")
+
+    @property
+    def effective_rcond(self) -> float:
+        """``rcond``, or the basis's own default when unset."""
+        if self.rcond is not None:
+            return self.rcond
+        return DEFAULT_RCOND[self.basis]
+
+
+DEFAULT_RCOND = {"kl": 1e-3, "zernike": 0.05}
+"""rcond of each basis when ``calibration.rcond`` is unset (docs/SOURCES.md): Zernike 0.05, the
+optimum of a scan; KL 1e-3, no truncation (its IM's smallest singular value is 0.068 of the
+largest on the reference system)."""
 
 
 class ControllerConfig(Section):
@@ -211,7 +243,9 @@ class ControllerConfig(Section):
     kind: Literal["integrator", "eof", "rlmmse"] = Field("integrator", description="controller")
     gain: float = Field(0.4, ge=0, le=10, description="integrator gain g (paper: 0.4, tuned with seeing)")
     leak: float = Field(0.99, ge=0, le=1, description="integrator leak k (paper: 0.99)")
-    num_modes: int = Field(300, ge=1, le=2000, description="controlled Zernike modes (paper: 300 in July)")
+    num_modes: int = Field(300, ge=1, le=2000, description=(
+        "controlled modes, the first of the calibration's basis (paper: 300 Zernikes in July); clamped to "
+        "the modes calibrated"))
     lo_gain: float = Field(1.0, ge=0, le=5, description="modal gain below cutoff_lod (paper: 1)")
     ho_gain: float = Field(0.4, ge=0, le=5, description="modal gain above cutoff_lod (paper: 0.4)")
     cutoff_lod: float = Field(5.0, ge=0, le=50, description=(
