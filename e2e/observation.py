@@ -48,7 +48,7 @@ from .predictability import bound_summary
 from .rng import rng_for
 from .science import ScienceCamera, segment_schedule, snapshot_times_s
 from .simulation import make_loop, part_ratios, settle_frames, settled, stream_statistics
-from .stability import predictor_loop_radius
+from .stability import integrator_stability, predictor_loop_radius
 from .system import AOSystem, build_system
 from .telemetry import Telemetry
 from .telescope import KECK_DIAMETER_M
@@ -312,6 +312,8 @@ class Observation:
             "training_ao_frames_outside_science": self.training_frames_run,
             "predictor_fit_seconds": getattr(self.predictor, "fit_seconds", []),
             "predictor_loop_spectral_radius": self.predictor_radius,
+            # the integrator half, as in pwfc simulate's summary (e2e.stability.integrator_stability)
+            **integrator_stability(self.system.calibration, self.cfg.controller, self.cfg.loop.delay_frames),
             "strehl_offaxis_psf": cam.strehl(psf, perfect),
             "turbulence_repeats_after_s": self.loop.atmosphere.repeats_after_s,
             "frozen_fraction": self.cfg.atmosphere.frozen_fraction,

@@ -16,7 +16,7 @@ from .control.predictive import make_controller
 from .loop import ClosedLoop
 from .predictability import bound_summary
 from .rng import rng_for
-from .stability import predictor_loop_radius
+from .stability import integrator_stability, predictor_loop_radius
 from .system import AOSystem, build_system
 from .telemetry import Telemetry
 from .telescope import KECK_DIAMETER_M
@@ -59,7 +59,8 @@ def telemetry_header(cfg: Config, system: AOSystem, controller_name: str) -> dic
         "FRAMERAT": (cfg.wfs.frame_rate_hz, "AO frame rate (Hz)"),
         "V2OPD": (cfg.dm.volts_to_opd_um, "um of OPD per volt"),
         "NACT": (system.dm.num_actuators, "controlled actuators"),
-        "NMODES": (cfg.controller.num_modes, "controlled Zernike modes"),
+        "NMODES": (min(cfg.controller.num_modes, system.calibration.num_modes), "controlled modes"),
+        "CALBASIS": (system.calibration.basis, "modal basis of the calibration"),
         "DELAY": (cfg.loop.delay_frames, "true loop delay (frames)"),
         "FROZFRAC": (cfg.atmosphere.frozen_fraction, "share of controllable power in frozen flow"),
         "TURBREP": ("never", "turbulence_repeats_after_s: it never repeats"),
@@ -157,13 +158,16 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
         "guide_star_mag_h": cfg.wfs.guide_star_mag_h,
         "turbulence_repeats_after_s": loop.atmosphere.repeats_after_s,  # null: never
         "frozen_fraction": cfg.atmosphere.frozen_fraction,
-        "pwfc_version": __version__,
         "evolution": cfg.atmosphere.evolution,
         "perfect_predictor_bound": bound_summary(cfg, KECK_DIAMETER_M),
         # [controller]'s integrator on its controlled modes: the loop gain each runs at, the slowest
         # one's decay and the gain margin (e2e.stability.integrator_stability)
         **integrator_stability(system.calibration, cfg.controller, cfg.loop.delay_frames),
+        "pwfc_version": __version__,
     }
+    if summary["gain_margin"] is not None and summary["gain_margin"] < 1.0:
+        log.warning("the integrator (gain %g) is unstable on its controlled modes: gain margin %.2f, spectral "
+                    "radius %.3f", cfg.controller.gain, summary["gain_margin"], summary["controlled_loop_spectral_radius"])
     if predicting is not None:
         integ = stream_statistics(telemetry.scalars, settled(~on, settle))
         pred = stream_statistics(telemetry.scalars, settled(on, settle))

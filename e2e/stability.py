@@ -11,6 +11,17 @@ of ``A`` is below 1 (the turbulence only drives it; it does not change ``A``).
 With a predictor, the loop also feeds back through the POL commands it predicts from
 (:func:`predictive_loop_operator`): its stability depends on the filter learnt from the data, so
 it is evaluated for each fitted filter (a matrix-free operator, its largest eigenvalues by ARPACK).
+
+Restricted to the controlled modes the integrator's loop decouples: with ``CM = M2C_N G_N R_N``
+and ``D M2C = IM``, the loop gain of the controlled subspace is ``G_C^(1/2) [R IM]_CC G_C^(1/2)``
+(C the modes of nonzero modal gain among the first N), symmetric, and each of its eigenvalues mu
+is a scalar loop ``x(t) = k x(t-1) - g mu [(1 - f) x(t-n) + f x(t-n-1)]``
+(:func:`scalar_loop_radius`). :func:`integrator_stability` gives the spectral radius of the
+loop on the controlled subspace (the slowest controlled direction; the uncontrolled ones decay
+at the leak, which says nothing) and the gain margin: the factor by which the integrator gain g
+can be multiplied before the loop goes unstable, ``g_c(k, d) / (g max mu)`` with ``g_c`` the
+critical gain of the scalar loop (:func:`critical_gain`; for a whole-frame delay d and k = 1,
+``2 sin(pi / (2 (2d - 1)))``: 2 for d = 1, 1 for d = 2).
 """
 from __future__ import annotations
 
@@ -62,6 +73,73 @@ def spectral_radius(a: np.ndarray) -> float:
 def loop_spectral_radius(cm: np.ndarray, d: np.ndarray, gain: float, leak: float, delay_frames: float) -> float:
     """Spectral radius of the integrator loop (below 1: stable)."""
     return spectral_radius(loop_matrix(cm, d, gain, leak, delay_frames))
+
+
+def scalar_loop_radius(loop_gain: complex, leak: float, delay_frames: float) -> float:
+    """Spectral radius of one mode's loop ``x(t) = k x(t-1) - G [(1 - f) x(t-n) + f x(t-n-1)]``
+    (``G = loop_gain``, d = n + f ``delay_frames``): the largest root of
+    ``z^(n+1) - k z^n + G (1 - f) z + G f``, the companion matrix of :func:`loop_matrix` for one
+    mode."""
+    n = int(np.floor(delay_frames))
+    f = delay_frames - n
+    if n < 1:
+        raise ValueError("the loop delay must be at least one frame")
+    coeffs = np.zeros(n + 2, dtype=complex)
+    coeffs[0], coeffs[1] = 1.0, -leak
+    coeffs[n] += loop_gain * (1 - f)
+    coeffs[n + 1] += loop_gain * f
+    return float(np.max(np.abs(np.roots(coeffs))))
+
+
+def critical_gain(leak: float, delay_frames: float, tol: float = 1e-10) -> float:
+    """Smallest loop gain G > 0 at which the scalar loop of :func:`scalar_loop_radius` reaches a
+    spectral radius of 1 (a log-spaced scan, then bisection). For leak 1 and a whole-frame delay
+    d: ``2 sin(pi / (2 (2d - 1)))``; for d = 1, ``1 + leak``."""
+    grid = np.geomspace(1e-3, 1e3, 241)
+    unstable = [scalar_loop_radius(g, leak, delay_frames) >= 1.0 for g in grid]
+    if not any(unstable):
+        return float("inf")
+    first = int(np.argmax(unstable))
+    if first == 0:
+        return 0.0
+    lo, hi = grid[first - 1], grid[first]
+    while hi - lo > tol * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if scalar_loop_radius(mid, leak, delay_frames) < 1.0 else (lo, mid)
+    return float(0.5 * (lo + hi))
+
+
+def modal_loop_gains(calibration, ctrl) -> np.ndarray:
+    """Eigenvalues (ascending) of the controlled subspace's loop gain at unit integrator gain,
+    ``G_C^(1/2) [R IM]_CC G_C^(1/2)`` (C: :meth:`e2e.calibration.Calibration.controlled_modes`,
+    R the first N rows of pinv(IM), G_C their modal gains): the loop gain of each controlled
+    direction is g times one of them."""
+    c = calibration.controlled_modes(ctrl)
+    root = np.sqrt(np.abs(calibration.modal_gains(ctrl)[c]))
+    block = calibration.reconstructor[c] @ calibration.im[:, c]
+    block = root[:, None] * (0.5 * (block + block.T)) * root[None, :]
+    return np.sort(np.linalg.eigvalsh(block))
+
+
+def integrator_stability(calibration, ctrl, delay_frames: float) -> dict:
+    """The integrator ``ctrl`` (gain, leak, modes and modal gains) on ``calibration`` with the
+    loop delay, for the summaries: the basis, the calibrated and controlled modes, the extreme
+    eigenvalues of the controlled block of pinv(IM) IM at unit modal gain
+    (``controlled_mode_gain_min/max``), the spectral radius of the loop restricted to the
+    controlled subspace and the gain margin (module docstring). None where no mode is
+    controlled."""
+    unit = calibration.controlled_mode_gains(ctrl)
+    out = {"calibration_basis": calibration.basis, "calibrated_modes": calibration.num_modes,
+           "controlled_modes": int(unit.size), "controlled_mode_gain_min": None, "controlled_mode_gain_max": None,
+           "controlled_loop_spectral_radius": None, "gain_margin": None}
+    if unit.size == 0:
+        return out
+    mu = modal_loop_gains(calibration, ctrl)
+    radius = max(scalar_loop_radius(ctrl.gain * m, ctrl.leak, delay_frames) for m in np.unique(np.round(mu, 12)))
+    margin = critical_gain(ctrl.leak, delay_frames) / (ctrl.gain * mu[-1]) if ctrl.gain * mu[-1] > 0 else None
+    out.update(controlled_mode_gain_min=float(unit[0]), controlled_mode_gain_max=float(unit[-1]),
+               controlled_loop_spectral_radius=radius, gain_margin=None if margin is None else float(margin))
+    return out
 
 
 def _interpolated(history: np.ndarray, lag_frames: float) -> np.ndarray:

@@ -153,9 +153,18 @@ def test_full_residual_is_at_least_the_filtered_one():
 
 
 def test_too_high_a_gain_is_reported_as_unstable():
-    cfg = config_from_dict(tiny_dict(controller={"gain": 2.5}, loop={"seconds": 1.0, "divergence_frames": 100}))
+    """g = 3 (gain margin 1.43 / 3 = 0.48): the residual runs away and the loop stops. At g = 2.5
+    (margin 0.57) the loop is unstable too, but the PyWFS's optical gain drops at residuals of a
+    radian, so it settles in a limit cycle at 1.5 times the open-loop residual (measured on the
+    KL basis; the Zernike one ran away), below the 3x of the detector: its summary says it (gain
+    margin below 1, controlled-loop spectral radius 1.32)."""
+    cfg = config_from_dict(tiny_dict(controller={"gain": 3.0}, loop={"seconds": 1.0, "divergence_frames": 100}))
     with pytest.raises(LoopDivergedError, match="diverged"):
         simulate(cfg)
+    cfg = config_from_dict(tiny_dict(controller={"gain": 2.5}, loop={"seconds": 0.3, "divergence_frames": 100}))
+    summary = simulate(cfg).summary
+    assert summary["gain_margin"] == pytest.approx(1 / 0.7 / 2.5, rel=1e-6)
+    assert summary["controlled_loop_spectral_radius"] > 1.3
 
 
 def test_loop_closes_and_corrects():

@@ -1,5 +1,7 @@
-"""The loop as a linear system: the model against the loop as it runs, and a spectral radius below
-1 for every controller setting of the shipped configs (e2e.stability)."""
+"""The loop as a linear system: the model against the loop as it runs, a spectral radius below
+1 for every controller setting of the shipped configs, the critical gain and gain margin against
+their closed forms, and (slow) every config's controlled modes at their full loop gain
+(e2e.stability)."""
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +12,8 @@ from e2e.calibration import fourier_gain_operator
 from e2e.config import config_from_dict, load_config
 from e2e.config.campaign import load_campaign
 from e2e.simulation import make_loop
-from e2e.stability import loop_matrix, loop_spectral_radius, zonal_interaction_matrix
+from e2e.stability import (critical_gain, integrator_stability, loop_matrix, loop_spectral_radius,
+                           scalar_loop_radius, spectral_radius, zonal_interaction_matrix)
 from e2e.system import build_system
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -69,6 +72,54 @@ def test_modal_gains_keep_cm_im_positive():
     assert np.sum(ev.real > 0.5) == np.sum(system.calibration.modal_gains(cfg.controller)[:30] > 0.5)
 
 
+@pytest.mark.parametrize("delay", [1, 2, 3, 4])
+def test_critical_gain_of_an_integrator_with_a_whole_frame_delay(delay):
+    """V(t) = V(t-1) - g V(t-d): z^d - z^(d-1) + g has a root on the unit circle first at
+    g = 2 sin(pi / (2 (2d - 1))): 2 for d = 1, 1 for d = 2, 0.618 for d = 3; with a leak k < 1,
+    1 + k for d = 1, still 1 for d = 2 (the product of the two roots is g)."""
+    assert critical_gain(1.0, delay) == pytest.approx(2 * np.sin(np.pi / (2 * (2 * delay - 1))), rel=1e-8)
+    if delay == 1:
+        assert critical_gain(0.99, 1) == pytest.approx(1.99, rel=1e-8)
+    if delay == 2:
+        assert critical_gain(0.99, 2) == pytest.approx(1.0, rel=1e-8)
+
+
+def test_critical_gain_with_the_fractional_delay_and_the_loop_matrix():
+    """d = 1.7: z^2 - (k - 0.3 g) z + 0.7 g, complex roots of modulus sqrt(0.7 g): g_c = 1 / 0.7
+    whatever the leak. The companion matrix of e2e.stability (one mode, CM = D = 1) crosses a
+    spectral radius of 1 there, and its radius is that of the scalar polynomial."""
+    g_c = critical_gain(0.99, 1.7)
+    assert g_c == pytest.approx(1 / 0.7, rel=1e-8)
+    one = np.ones((1, 1))
+    assert loop_spectral_radius(one, one, 0.999 * g_c, 0.99, 1.7) < 1.0 < loop_spectral_radius(one, one, 1.001 * g_c,
+                                                                                                0.99, 1.7)
+    for g in (0.1, 0.4, 1.2):
+        assert scalar_loop_radius(g, 0.99, 1.7) == pytest.approx(loop_spectral_radius(one, one, g, 0.99, 1.7), rel=1e-9)
+
+
+@pytest.mark.parametrize("ho_gain, cutoff_lod", [(0.0, 3.0), (0.4, 2.0)])
+def test_gain_margin_and_controlled_radius_are_those_of_the_loop(ho_gain, cutoff_lod):
+    """Tiny system, 1.7-frame delay: the summary's controlled-loop spectral radius is that of the
+    companion matrix of the modal loop on the controlled modes (CM = G_C R_C, D = IM_C), and the
+    zonal loop of e2e.stability (the real DM and PyWFS, every direction) goes unstable between
+    0.98 and 1.02 times the gain margin (g_c / (g max mu) = 3.57 at g = 0.4)."""
+    cfg = config_from_dict(tiny_dict(wfs={"photon_noise": False, "read_noise_e": 0.0},
+                                     controller={"ho_gain": ho_gain, "cutoff_lod": cutoff_lod}))
+    system = build_system(cfg)
+    cal, ctrl = system.calibration, cfg.controller
+    stats = integrator_stability(cal, ctrl, 1.7)
+    c = cal.controlled_modes(ctrl)
+    modal = loop_matrix(cal.modal_gains(ctrl)[c, None] * cal.reconstructor[c], cal.im[:, c], ctrl.gain, ctrl.leak, 1.7)
+    assert stats["controlled_loop_spectral_radius"] == pytest.approx(spectral_radius(modal), rel=1e-9)
+    assert stats["gain_margin"] == pytest.approx(critical_gain(ctrl.leak, 1.7) / ctrl.gain, rel=1e-6)
+    d = zonal_interaction_matrix(system.wfs, system.dm)
+    margin = stats["gain_margin"]
+    assert loop_spectral_radius(system.cm, d, 0.98 * margin * ctrl.gain, ctrl.leak, 1.7) < 1.0
+    assert loop_spectral_radius(system.cm, d, 1.02 * margin * ctrl.gain, ctrl.leak, 1.7) > 1.0
+    # the uncontrolled directions decay at the leak: the zonal radius says nothing more
+    assert loop_spectral_radius(system.cm, d, ctrl.gain, ctrl.leak, 1.7) == pytest.approx(ctrl.leak, abs=2e-3)
+
+
 def _cm_settings(path: Path) -> list:
     """Every (CM section, integrator gain, leak) a config runs: [controller] and [predictor] (its
     integrator before the swap) of the config or of each of its datasets."""
@@ -104,20 +155,52 @@ def test_every_config_setting_is_stable(reference_system):
         assert radius < 1.0, (n_modes, lo, ho, cof, gain, leak, radius)
 
 
+def _configs_and_controllers(path: Path) -> list:
+    """(config, controller section) of every CM a config runs ([controller], [predictor]; of each dataset)."""
+    systems = [d.config for d in load_campaign(path).datasets] if "[[dataset]]" in path.read_text() \
+        else [load_config(path)]
+    return [(cfg, ctrl) for cfg in systems for ctrl in (cfg.controller, cfg.predictor) if ctrl is not None]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.stem)
+def test_every_config_controls_its_modes_at_their_full_gain(path):
+    """Full size (80-px pupil, the config's own calibration): for every CM a config runs, the
+    eigenvalues of the controlled block of pinv(IM) IM lie in [0.95, 1.05] (measured 1 to 1e-14
+    with the KL basis; with the Zernike basis of earlier versions 0.27-1.0 at CoF 3 and 0.011-1.0
+    at CoF 5 with HO gain 0, about 0 with HO gain > 0: docs/SOURCES.md), the loop on them decays
+    faster than the leak and its gain margin is above 2 (3.57 at g = 0.4)."""
+    for cfg, ctrl in _configs_and_controllers(path):
+        stats = integrator_stability(build_system(cfg).calibration, ctrl, cfg.loop.delay_frames)
+        label = (path.name, ctrl.kind, ctrl.num_modes, ctrl.ho_gain, ctrl.cutoff_lod, stats)
+        assert 0.95 <= stats["controlled_mode_gain_min"] and stats["controlled_mode_gain_max"] <= 1.05, label
+        assert stats["controlled_loop_spectral_radius"] < ctrl.leak and stats["gain_margin"] > 2.0, label
+        print(path.name, ctrl.kind, stats)
+
+
 def test_the_fourier_step_filter_with_ho_gain_0_is_unstable(reference_system):
     """What the modal diagonal fixes: the paper's literal reading (step filter on the voltage map,
-    then the integrator of Table 1) has a spectral radius above 1 with HO gain 0."""
+    then the integrator of Table 1) has a spectral radius above 1 with HO gain 0 on the Zernike
+    calibration (measured 1.064, 19 eigenvalues of CM D below -1e-3, at CoF 5 and 300 modes). On
+    the KL calibration it is only marginally stable (0.99003, above the leak; at CoF 3, 0.9909 with
+    one eigenvalue at -0.002), and the modal diagonal is stable on both."""
     system, d = reference_system
     dm = system.dm
     ctrl = system.config.controller.model_copy(update=dict(ho_gain=0.0, cutoff_lod=5.0))
-    unit = system.calibration.command_matrix(ctrl, modal_gains=False).astype(float)
-    literal = fourier_gain_operator(dm.actuator_ij, 21, dm.cfg.pitch_m, 10.95, 5.0, 1.0, 0.0) @ unit
-    assert loop_spectral_radius(literal, d, 0.4, 0.99, 1.7) > 1.02
-    assert np.linalg.eigvals(literal @ d).real.min() < -0.05
-    ev = np.linalg.eigvals(system.calibration.command_matrix(ctrl).astype(float) @ d)
-    assert ev.real.min() > -1e-3 and ev.real.max() < 1.01
-    assert loop_spectral_radius(system.calibration.command_matrix(ctrl), d, 0.4, 0.99, 1.7) < 1.0
-    assert loop_spectral_radius(system.calibration.command_matrix(ctrl), d, 2.5, 0.99, 1.7) > 1.0  # too much gain
+    step = fourier_gain_operator(dm.actuator_ij, 21, dm.cfg.pitch_m, 10.95, 5.0, 1.0, 0.0)
+    zernike = build_system(config_from_dict({"calibration": {"basis": "zernike"}}))
+    for cal, unstable in ((zernike.calibration, True), (system.calibration, False)):
+        literal = step @ cal.command_matrix(ctrl, modal_gains=False).astype(float)
+        radius = loop_spectral_radius(literal, d, 0.4, 0.99, 1.7)
+        if unstable:
+            assert radius > 1.02 and np.linalg.eigvals(literal @ d).real.min() < -0.05
+        else:
+            assert 0.99 <= radius < 0.995
+        cm = cal.command_matrix(ctrl).astype(float)
+        ev = np.linalg.eigvals(cm @ d)
+        assert ev.real.min() > -1e-3 and ev.real.max() < 1.01
+        assert loop_spectral_radius(cm, d, 0.4, 0.99, 1.7) < 1.0
+        assert loop_spectral_radius(cm, d, 2.5, 0.99, 1.7) > 1.0  # too much gain
 
 
 def test_ho_gain_0_keeps_a_flat_dm_rms_for_3_s():
