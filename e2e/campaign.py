@@ -404,5 +404,6 @@ def build_campaign_products(campaign: Campaign, out: Path, manifest: dict) -> No
     from pipelines.campaign import build_campaign_products as build
 
     done = lambda task: manifest["datasets"][task]["status"] == "complete"
-    manifest["summary"] = build(out, [(d.name, d.replicas) for d in campaign.datasets
-                                      if all(done(t) for t, _ in d.tasks())])
+    complete = [d for d in campaign.datasets if all(done(t) for t, _ in d.tasks())]
+    manifest["summary"] = build(out, [(d.name, d.replicas) for d in complete],
+                                sweeps={d.name: d.sweep for d in complete if d.sweep is not None})

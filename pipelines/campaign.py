@@ -25,7 +25,8 @@ SUMMARY_COLUMNS = ("dataset", "protocol", "replicas",
                    "full_median_ratio", "full_std_ratio", "ref_median_ratio", "ref_std_ratio",
                    "contrast_gain_3lod", "contrast_gain_3lod_lo", "contrast_gain_3lod_hi",
                    "log_gain_3_7lod", "log_gain_3_7lod_lo", "log_gain_3_7lod_hi",
-                   "gain", "mixing", "ho_gain", "cutoff_lod", "order", "integrator_ho_gain", "integrator_cutoff_lod")
+                   "gain", "mixing", "ho_gain", "cutoff_lod", "order", "integrator_ho_gain", "integrator_cutoff_lod",
+                   "sweep_key", "sweep_value")
 CONTRAST_COLUMNS = ("sep_lod", "sep_arcsec", "noise_integrator", "noise_predictor", "contrast_integrator",
                     "contrast_predictor", "gain", "gain_lo", "gain_hi", "gain_raw", "flag_rotation", "flag_throughput")
 #: ratios of a replicated dataset reported as the geometric mean of the replicas, without interval
@@ -86,10 +87,14 @@ def dataset_dirs(out: Path, name: str, replicas: int) -> list[Path]:
     return [out / name] if replicas == 1 else [out / name / f"r{r:02d}" for r in range(replicas)]
 
 
-def build_campaign_products(out: Path, datasets: list[tuple[str, int]]) -> list[dict]:
+def build_campaign_products(out: Path, datasets: list[tuple[str, int]],
+                            sweeps: dict[str, tuple[str, object]] | None = None) -> list[dict]:
     """summary.csv and the campaign figures from the files of the complete ``datasets``
-    (``(name, replicas)``, each of whose runs holds ``dataset.json``); returns the rows."""
+    (``(name, replicas)``, each of whose runs holds ``dataset.json``); ``sweeps`` names the
+    swept setting and value of the datasets of a ``[sweep]`` (columns ``sweep_key``,
+    ``sweep_value`` and one figure per setting, :func:`sweep_figures`); returns the rows."""
     out = Path(out)
+    sweeps = sweeps or {}
     rows, tables, tele = [], {}, {}
     for name, replicas in datasets:
         dirs = dataset_dirs(out, name, replicas)
@@ -102,10 +107,41 @@ def build_campaign_products(out: Path, datasets: list[tuple[str, int]]) -> list[
             tables[name] = combine_contrast([io.read_csv(d / "contrast.csv") for d in dirs])
             io.write_csv(out / name / "contrast.csv", tables[name])
         tele[name] = {h: io.read_telemetry(dirs[0] / h / "telemetry.fits") for h in ("integrator", "predictor")}
+        if name in sweeps:
+            rows[-1]["sweep_key"], rows[-1]["sweep_value"] = sweeps[name]
     write_summary_csv(out / "summary.csv", rows)
     if rows:
         _figures(out, tables, tele)
+        sweep_figures(out, rows)
     return rows
+
+
+def sweep_series(rows: list[dict]) -> dict[str, dict[str, np.ndarray]]:
+    """Per swept setting, the numeric values of its points in increasing order with the gain at
+    3 lambda/D and the mean gain over 3-7 lambda/D (exp of the mean log gain), each with its 68 %
+    interval (``lo``, ``hi``)."""
+    out = {}
+    for key in dict.fromkeys(r["sweep_key"] for r in rows if r.get("sweep_key")):
+        points = [r for r in rows if r.get("sweep_key") == key and isinstance(r.get("sweep_value"), (int, float))
+                  and not isinstance(r.get("sweep_value"), bool)]
+        if not points:
+            continue
+        points.sort(key=lambda r: r["sweep_value"])
+        col = lambda c, f=float: np.array([f(r[c]) if r.get(c) is not None else np.nan for r in points], dtype=float)
+        series = {"value": col("sweep_value"), "dataset": [r["dataset"] for r in points]}
+        for name in ("contrast_gain_3lod", "contrast_gain_3lod_lo", "contrast_gain_3lod_hi"):
+            series[name] = col(name)
+        for name in ("log_gain_3_7lod", "log_gain_3_7lod_lo", "log_gain_3_7lod_hi"):
+            series[name.replace("log_gain", "gain")] = np.exp(col(name))
+        out[key] = series
+    return out
+
+
+def sweep_figures(out: Path, rows: list[dict]) -> None:
+    """``sweep_SECTION.KEY.png``: the contrast gain at 3 lambda/D and over 3-7 lambda/D against each
+    swept setting, with their 68 % bands."""
+    for key, series in sweep_series(rows).items():
+        figures.sweep(series, key, out / f"sweep_{key}")
 
 
 def headline(row: dict) -> str:

@@ -116,6 +116,29 @@ def contrast_gain(sep: np.ndarray, gains: Mapping[str, np.ndarray], stem: str | 
     return fig
 
 
+def sweep(series: Mapping[str, np.ndarray], setting: str, stem: str | Path) -> Figure:
+    """The contrast gain at 3 lambda/D and over 3-7 lambda/D against the values of one swept
+    ``setting`` (``pipelines.campaign.sweep_series``), each with its 68 % band; 1 dashed."""
+    fig = new_figure()
+    ax = fig.add_subplot()
+    x = series["value"]
+    for i, (name, label) in enumerate((("contrast_gain_3lod", r"at 3 $\lambda/D$"),
+                                       ("gain_3_7lod", r"mean over 3-7 $\lambda/D$"))):
+        ax.plot(x, series[name], "o-", color=f"C{i}", label=label)
+        ax.fill_between(x, series[f"{name}_lo"], series[f"{name}_hi"], color=f"C{i}", alpha=0.25, lw=0,
+                        label="68 % interval")
+    ax.axhline(1.0, color="k", ls="--", lw=1, label="no gain")
+    if np.all(x > 0) and x.max() / x.min() > 20:
+        ax.set_xscale("log")
+    ax.set_xlabel(setting)
+    ax.set_ylabel(r"contrast gain $C_{int}/C_{pred}$ [ratio]")
+    ax.set_title(f"Contrast gain against {setting} (> 1: predictor better)")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    save(fig, stem)
+    return fig
+
+
 def images(frames: Mapping[str, np.ndarray], stem: str | Path, *, pxscale_arcsec: float,
            unit: str = "DN", percentile: float = 99.5) -> Figure:
     """Post-processed images side by side, same (symmetric) colour scale, axes in arcsec."""

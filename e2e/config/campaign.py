@@ -17,6 +17,18 @@
 
 Every dataset is validated at load time as a whole system; an error names the dataset.
 
+A ``[sweep]`` table maps dotted settings to lists of values; each ``[[dataset]]`` is then run
+once per value of each swept setting, the others at the dataset's own values (one setting at a
+time, a sensitivity study), on the dataset's seeds, so every point of a sweep sees the same random
+draws and differs only by the setting (common random numbers):
+
+    [sweep]
+    "atmosphere.frozen_fraction" = [0.1, 0.3, 0.5, 1.0]
+    "atmosphere.boiling_time_s" = [0.03, 0.3, 3.0]
+
+names the datasets ``NAME-frozen_fraction-0.1`` ... ``NAME-boiling_time_s-3`` (``Dataset.sweep``
+holds the setting and its value; the campaign draws the gain against each swept setting).
+
 ``replicas = N`` runs the dataset N times, replica 0 with the dataset's seed and replica r > 0
 with a seed derived from it (new turbulence, quasi-statics and noise), each a task of its own
 (``DIR/NAME/r00`` ...), and the campaign combines them (``pipelines.uncertainty.combine``).
@@ -49,6 +61,7 @@ class Dataset:
     index: int
     config: Config
     replicas: int = 1
+    sweep: tuple[str, object] | None = None  # (dotted setting, value) of a [sweep] point
 
     def tasks(self) -> list[tuple[str, Config]]:
         """The runs of this dataset: ``[(name, config)]``, or one ``("NAME/rNN", config)`` per
@@ -103,6 +116,9 @@ def _dataset(base_dict: dict, base: Config, spec, index: int, source: str, seen:
     if name.lower() in campaign_names():
         raise ConfigError(f"{where}.name = {name!r} is invalid: the run writes a file of its own under that name "
                           f"({', '.join(sorted(campaign_names()))}).")
+    if name.lower().startswith("sweep_"):
+        raise ConfigError(f"{where}.name = {name!r} is invalid: names starting with 'sweep_' are the figures of a "
+                          "[sweep].")
     where = f"{source}: dataset[{index}] '{name}'"
     if name.lower() in seen:  # one folder each, on case-insensitive file systems too
         raise ConfigError(f"{where}: the name is used by another dataset.")
@@ -123,6 +139,45 @@ def _dataset(base_dict: dict, base: Config, spec, index: int, source: str, seen:
     return Dataset(name, index, config_from_dict(merged, where), replicas)
 
 
+MAX_SWEEP_VALUES = 32
+
+
+def sweep_points(sweep, source: str) -> list[tuple[str, object]]:
+    """The points of a ``[sweep]`` table: (dotted setting, value), one setting at a time, in the
+    order written."""
+    if not isinstance(sweep, dict) or not sweep:
+        raise ConfigError(f"{source}: [sweep] must be a table of dotted settings, each with a list of values.")
+    points = []
+    for key, values in sweep.items():
+        section = key.split(".", 1)[0]
+        if key.count(".") != 1 or section not in DATASET_SECTIONS:
+            raise ConfigError(f"{source}: sweep key '{key}' must be SECTION.KEY with a section of "
+                              f"{', '.join(sorted(DATASET_SECTIONS))}.")
+        if not isinstance(values, list) or not 1 <= len(values) <= MAX_SWEEP_VALUES:
+            raise ConfigError(f"{source}: sweep.{key} must be a list of 1 to {MAX_SWEEP_VALUES} values.")
+        if any(isinstance(v, (dict, list)) for v in values) or len({repr(v) for v in values}) != len(values):
+            raise ConfigError(f"{source}: sweep.{key} must list distinct numbers, strings or booleans.")
+        points += [(key, v) for v in values]
+    return points
+
+
+def _value_label(value) -> str:
+    """A value as it goes into a dataset's name: 0.3, 1e-05, true, kaon303."""
+    return str(value).lower() if isinstance(value, bool) else (f"{value:g}" if isinstance(value, float) else str(value))
+
+
+def _swept(spec: dict, key: str, value) -> dict:
+    """A copy of a dataset spec with the dotted setting ``key`` at ``value``, renamed after it."""
+    section, leaf = key.split(".")
+    out = copy.deepcopy(spec)
+    if not isinstance(out.get(section, {}), dict):
+        return out  # the dataset's own check names the bad section
+    out.setdefault(section, {})[leaf] = value
+    if isinstance(spec.get("name"), str):
+        out["name"] = f"{spec['name']}-{leaf}-{_value_label(value)}"
+    return out
+
+
 def load_campaign(path, overrides: list[str] | tuple[str, ...] = (), settings: dict | None = None) -> Campaign:
     """Read and validate a campaign TOML file; ``overrides`` (``--set`` texts) and ``settings``
     (``{"section.key": value}``) apply to the shared system."""
@@ -132,7 +187,19 @@ def load_campaign(path, overrides: list[str] | tuple[str, ...] = (), settings: d
     if not specs or not isinstance(specs, list):
         raise ConfigError(f"{source}: a campaign needs at least one [[dataset]] entry.")
     base_dict = apply_overrides(data, overrides, settings)
+    sweep = base_dict.pop("sweep", None)
     base = config_from_dict(base_dict, source)
     seen: set = set()
-    datasets = tuple(_dataset(base_dict, base, spec, i, source, seen) for i, spec in enumerate(specs))
-    return Campaign(base, datasets, source)
+    if sweep is None:
+        datasets = tuple(_dataset(base_dict, base, spec, i, source, seen) for i, spec in enumerate(specs))
+        return Campaign(base, datasets, source)
+    points = sweep_points(sweep, source)
+    datasets = []
+    for i, spec in enumerate(specs):
+        if isinstance(spec, dict) and "seed" not in spec:
+            spec = {**spec, "seed": dataset_seed(base.seed, i)}  # one seed for every point of the sweep
+        for key, value in points:
+            ds = _dataset(base_dict, base, _swept(spec, key, value) if isinstance(spec, dict) else spec,
+                          len(datasets), source, seen)
+            datasets.append(Dataset(ds.name, ds.index, ds.config, ds.replicas, (key, value)))
+    return Campaign(base, tuple(datasets), source)
