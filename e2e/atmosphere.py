@@ -248,8 +248,9 @@ def shifted(screen: np.ndarray, offset_px: np.ndarray, n: int) -> np.ndarray:
 
 def wind_matched_times_s(specs: list[LayerSpec], tau0_s: float):
     """The ``"wind_matched_ar1"`` decorrelation times: a function of the modes' spatial frequency
-    ``kr`` (cycles per m) giving (Cn2 weight (groups, 1), tau_k (groups, modes), s), one group per
-    wind speed, ``tau_k = -tau0 / ln J0(2 pi |k| v tau0)`` (module docstring)."""
+    ``kr`` (cycles per m) giving (Cn2 weight (groups, 1), tau_k (groups, modes) in s), one group
+    per wind speed, ``tau_k = -tau0 / ln J0(2 pi |k| v tau0)`` (module docstring). Bit for bit the
+    evolving part of earlier versions."""
     speeds = sorted({s.speed_mps for s in specs})
     cn2 = np.array([sum(s.cn2_fraction for s in specs if s.speed_mps == v) for v in speeds])[:, None]
 
