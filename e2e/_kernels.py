@@ -1,6 +1,6 @@
 """Small fused loops (numba) for the hot paths of the fast PyWFS, the DM and the atmosphere; each
 is checked in the tests against its plain numpy expression (the ``*_numpy`` functions here, the
-dense influence product, the layer-by-layer atmosphere)."""
+dense influence product, the layer-by-layer atmosphere, ``add_tiles_numpy``)."""
 from __future__ import annotations
 
 import numpy as np
@@ -117,26 +117,84 @@ def cubic_shift_add(screen, row0, col0, wy, wx, weight, out):  # pragma: no cove
 
 
 @njit(cache=True, fastmath=True)
-def cubic_weights_into(frac, out):  # pragma: no cover - numba
-    """Catmull-Rom weights of the samples at offsets -1, 0, 1, 2 (``atmosphere.cubic_weights``)."""
+def bspline_weights_into(frac, out):  # pragma: no cover - numba
+    """Cubic B-spline weights of the samples at offsets -1, 0, 1, 2 for a point at ``frac`` in
+    [0, 1) (``atmosphere.bspline_weights``; the samples are B-spline coefficients)."""
+    g = 1.0 - frac
     f2, f3 = frac * frac, frac * frac * frac
-    out[0] = 0.5 * (-f3 + 2 * f2 - frac)
-    out[1] = 0.5 * (3 * f3 - 5 * f2 + 2)
-    out[2] = 0.5 * (-3 * f3 + 4 * f2 + frac)
-    out[3] = 0.5 * (f3 - f2)
+    out[0] = g * g * g / 6.0
+    out[1] = (3.0 * f3 - 6.0 * f2 + 4.0) / 6.0
+    out[2] = (-3.0 * f3 + 3.0 * f2 + 3.0 * frac + 1.0) / 6.0
+    out[3] = f3 / 6.0
 
 
 @njit(cache=True, fastmath=True)
 def add_layers(screens, row0, col0, frac_row, frac_col, weight, out):  # pragma: no cover - numba
     """out += sum over screens of weight[l] x screen l shifted to (row0 + frac_row, col0 + frac_col)
-    (``cubic_shift_add`` for every screen in one call; screens of weight 0 are skipped)."""
+    (``cubic_shift_add`` with the cubic B-spline weights, for every screen in one call: the
+    screens hold B-spline coefficients; screens of weight 0 are skipped)."""
     wy, wx = np.empty(4), np.empty(4)
     for k in range(len(screens)):
         if weight[k] == 0.0:
             continue
-        cubic_weights_into(frac_row[k], wy)
-        cubic_weights_into(frac_col[k], wx)
+        bspline_weights_into(frac_row[k], wy)
+        bspline_weights_into(frac_col[k], wx)
         cubic_shift_add(screens[k], row0[k], col0[k], wy, wx, weight[k], out)
+
+
+@njit(cache=True, fastmath=True)
+def _phase_ramp(shift, n, count, signed, out_re, out_im, scale):  # pragma: no cover - numba
+    """out[r] = scale exp(2 pi i f_r shift) for r < count, f_r = r / n (``rfftfreq``), minus 1 for
+    2 r >= n if ``signed`` (``fftfreq``), by the recurrence z^r (float64: its rounding, ~r 1e-16,
+    stays far below float32's)."""
+    a = 2.0 * np.pi * shift / n
+    z_re, z_im = np.cos(a), np.sin(a)
+    w_re, w_im = np.cos(2.0 * np.pi * shift), -np.sin(2.0 * np.pi * shift)  # exp(-2 pi i shift)
+    p_re, p_im = scale, 0.0
+    for r in range(count):
+        if 2 * r < n or not signed:
+            out_re[r], out_im[r] = p_re, p_im
+        else:
+            out_re[r], out_im[r] = p_re * w_re - p_im * w_im, p_re * w_im + p_im * w_re
+        p_re, p_im = p_re * z_re - p_im * z_im, p_re * z_im + p_im * z_re
+
+
+@njit(cache=True, fastmath=True)
+def add_tiles(re, im, row0, col0, frac_row, frac_col, weight, acc_re, acc_im):  # pragma: no cover - numba
+    """acc += sum over tiles k of weight[k] C_k(f) exp(2 pi i (f_y s_y + f_x s_x)): the half
+    spectra C_k (``numpy.fft.rfft2`` layout, (N, N // 2 + 1), real and imaginary parts apart so
+    the loops vectorise) of periodic N x N tiles, each translated exactly to the offset
+    s = (row0 + frac_row, col0 + frac_col) px (its inverse transform sampled at (s_y + i, s_x + j));
+    f_y = fftfreq(N), f_x = rfftfreq(N) (cycles per px). Tiles of weight 0 are skipped."""
+    n0, n1 = acc_re.shape
+    ey_re, ey_im = np.empty(n0), np.empty(n0)
+    ex_re64, ex_im64 = np.empty(n1), np.empty(n1)
+    ex_re, ex_im = np.empty(n1, np.float32), np.empty(n1, np.float32)
+    for k in range(len(re)):
+        w = weight[k]
+        if w == 0.0:
+            continue
+        _phase_ramp(row0[k] + frac_row[k], n0, n0, True, ey_re, ey_im, w)
+        _phase_ramp(col0[k] + frac_col[k], n0, n1, False, ex_re64, ex_im64, 1.0)
+        for c in range(n1):
+            ex_re[c], ex_im[c] = ex_re64[c], ex_im64[c]
+        tile_re, tile_im = re[k], im[k]
+        for r in range(n0):
+            a, b = np.float32(ey_re[r]), np.float32(ey_im[r])
+            t_re, t_im, o_re, o_im = tile_re[r], tile_im[r], acc_re[r], acc_im[r]
+            for c in range(n1):
+                ramp_re = a * ex_re[c] - b * ex_im[c]
+                ramp_im = a * ex_im[c] + b * ex_re[c]
+                o_re[c] += ramp_re * t_re[c] - ramp_im * t_im[c]
+                o_im[c] += ramp_re * t_im[c] + ramp_im * t_re[c]
+
+
+@njit(cache=True, fastmath=True)
+def pack_complex(re, im, scale, out):  # pragma: no cover - numba
+    """out = scale (re + i im) (complex64), the input of an inverse FFT."""
+    for r in range(re.shape[0]):
+        for c in range(re.shape[1]):
+            out[r, c] = np.complex64(scale * re[r, c] + 1j * (scale * im[r, c]))
 
 
 @njit(cache=True)
@@ -189,3 +247,14 @@ def add_power_runs_numpy(y, starts, length, binning):
     p = np.abs(y[:, runs_index(starts, length)]) ** 2  # (rows, kept columns)
     m0, m1 = p.shape[0] // binning, p.shape[1] // binning
     return p.reshape(m0, binning, m1, binning).sum(axis=(1, 3))
+
+
+def add_tiles_numpy(re, im, row0, col0, frac_row, frac_col, weight):
+    """The reference of add_tiles: the sum of the translated half spectra (complex128)."""
+    n0, n1 = re[0].shape
+    fy, fx = np.fft.fftfreq(n0)[:, None], (np.arange(n1) / n0)[None, :]
+    total = np.zeros((n0, n1), dtype=complex)
+    for k in range(len(re)):
+        s = (row0[k] + frac_row[k], col0[k] + frac_col[k])
+        total += weight[k] * (re[k] + 1j * im[k].astype(float)) * np.exp(2j * np.pi * (fy * s[0] + fx * s[1]))
+    return total

@@ -37,10 +37,37 @@ pupil crossings). Screen j of layer l is drawn from its own seed (the atmosphere
 so the frozen part is a pure function of time. The evolving part is drawn frame by frame, so
 ``opd_m`` must be called at non-decreasing times (as the loop does).
 
-Sub-pixel translations use a separable cubic-convolution (Keys / Catmull-Rom) kernel: every pupil
-pixel shares the same fractional offset, so a frame costs eight weighted array slices per screen;
-at the DM's control radius (1/8 cycle per pixel at 80 px) it keeps the power within 2 %, where
-bilinear interpolation would lose 15 %.
+**Frozen screens move exactly, or within 0.5 % in power, at every spatial frequency.** A layer's
+frozen part is split in two at ``|f_x|, |f_y| = (k_c + 1/2) / (2 n)`` cycles per pixel, the cell
+edge of the (2 n)-periodic grid nearest below 1/8 cycle per pixel (19.5/160: the DM's controllable
+square exactly on the reference 80-px pupil):
+
+- **low orders** (inside the square, tip/tilt included): the big screens above, stored as cubic
+  B-spline coefficients (the screen's spectrum divided by ``B(f_y) B(f_x)``,
+  ``B(f) = (2 + cos 2 pi f) / 3``, when it is drawn) and sampled with the 4-tap B-spline weights
+  of the fractional offset (eight weighted array slices per screen): cardinal cubic-spline
+  interpolation, exact at integer offsets, within 0.41 % in power at every offset up to the
+  square's corner (0.21 % on its sides, 0.02 % at half its size); the Catmull-Rom kernel of
+  earlier versions lost 3.0 % at that corner;
+- **high orders** (outside the square, up to the pupil grid's Nyquist frequency): a chain of
+  small periodic tiles of 2 n x 2 n px per layer, held as half spectra (Nyquist row and column
+  zeroed, so every translate of a tile is real), translated exactly by a phase ramp
+  ``exp(2 pi i f.s)``; every layer's one or two active tiles are summed in Fourier space and
+  the frame costs ONE inverse real FFT of 2 n x 2 n (FFTW when installed). Tile k of layer l is
+  drawn from its own seed (the atmosphere's seed, l, 1, k), chained and cross-faded like the big
+  screens (cos/sin over the last quarter of its time), and travels n px along the wind's faster
+  axis while in use, so the pupil never sees a tile's content twice; a tile lives for about one
+  pupil crossing (0.19-0.82 s on the quickstart sky), so the high orders stay frozen flow over
+  the 1-10 ms where frozen flow is accurate.
+
+The two parts partition the spectrum (the square is a union of cells of the tiles' grid, which
+is the evolving part's), so the sum keeps the von Karman statistics. The Catmull-Rom kernel
+used before for the whole spectrum lost, on the diagonal at a half-pixel offset, 3 % of the
+power at the DM's cutoff, 39 % at 20 lambda/D and 96 % at 32 lambda/D, and the loss changed
+with the offset, so the power beyond the DM (which aliases into the pyramid WFS) flickered at
+the rate the wind crosses pixels (tested: moved against unmoved screens, radial power spectra up
+to Nyquist; docs/SOURCES.md). On the quickstart sky (7 layers, winds doubled, 80 px) the
+frozen part costs ~0.4 ms per frame, single-threaded, against ~0.25 ms before.
 
 All screens are drawn at r0 = 1 m at 500 nm and scaled by ``r0(t)**(-5/6)`` each frame, so the
 seeing can follow a DIMM-like time series. OPD is achromatic: metres.
@@ -56,7 +83,8 @@ import scipy.fft
 import scipy.special
 from numba.typed import List
 
-from ._kernels import add_layers, frozen_geometry
+from . import fft
+from ._kernels import add_layers, add_tiles, frozen_geometry, pack_complex
 from .config.system import AtmosphereConfig
 
 R0_WAVELENGTH_M = 500e-9
@@ -74,6 +102,14 @@ KAON303 = (
 
 FADE_FRACTION = 0.25
 """Fraction of each frozen screen's main period over which it cross-fades into the next."""
+
+SPLIT_CYCLES_PER_PX = 0.125
+"""The big screens hold the frequencies below about this (cycles per px), the tiles those above:
+the split is the cell edge of the tiles' grid nearest below it (module docstring)."""
+
+TILE_STREAM = 1
+"""Tile k of a layer is drawn from the seed (the layer's seed, TILE_STREAM, k), its screen j from
+(the layer's seed, j)."""
 
 
 @dataclass(frozen=True)
@@ -134,7 +170,21 @@ def make_phase_screen(shape: tuple[int, int], pixel_m: float, r0_m: float, outer
                       rng: np.random.Generator, power_scale=None) -> np.ndarray:
     """Periodic von Karman phase screen (rad at the r0 wavelength), shape (ny, nx), by the FFT
     method: white complex noise coloured by sqrt(PSD df_x df_y); the mean (f = 0) is removed.
-    ``power_scale(fy, fx)`` (cycles per m, broadcast) multiplies the PSD (e.g. the frozen share)."""
+    ``power_scale(fy, fx)`` (cycles per m, broadcast) multiplies the PSD (e.g. the frozen share,
+    a band of frequencies, or the square of a real even filter such as the B-spline prefilter)."""
+    return coloured_screen(phase_screen_amplitude(shape, pixel_m, r0_m, outer_scale_m, power_scale), rng)
+
+
+def coloured_screen(amplitude: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The screen of :func:`make_phase_screen` for its colouring ``amplitude``
+    (:func:`phase_screen_amplitude`): Re fft2(a z), z complex white noise."""
+    noise = rng.standard_normal(amplitude.shape) + 1j * rng.standard_normal(amplitude.shape)
+    return scipy.fft.fft2(noise * amplitude).real
+
+
+def phase_screen_amplitude(shape: tuple[int, int], pixel_m: float, r0_m: float, outer_scale_m: float,
+                           power_scale=None) -> np.ndarray:
+    """The colouring of :func:`make_phase_screen`'s noise, sqrt(PSD df_x df_y), 0 at f = 0."""
     ny, nx = shape
     fy = scipy.fft.fftfreq(ny, pixel_m)[:, None]
     fx = scipy.fft.fftfreq(nx, pixel_m)[None, :]
@@ -144,15 +194,47 @@ def make_phase_screen(shape: tuple[int, int], pixel_m: float, r0_m: float, outer
         psd = psd * power_scale(fy, fx)
     amplitude = np.sqrt(psd / (ny * nx * pixel_m ** 2))
     amplitude[0, 0] = 0.0
+    return amplitude
+
+
+def phase_screen_half_spectrum(amplitude: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``rfft2`` of the screen :func:`make_phase_screen` draws with this ``amplitude`` (even:
+    a(-k) = a(k)) from this ``rng``, without a transform: the screen is Re(Y), Y = fft2(a z),
+    so its spectrum is ``(N / 2) a_k (z_{-k} + conj z_k)``, N the number of pixels."""
+    ny, nx = amplitude.shape
     noise = rng.standard_normal((ny, nx)) + 1j * rng.standard_normal((ny, nx))
-    return scipy.fft.fft2(noise * amplitude).real
+    half = nx // 2 + 1
+    mirrored = noise[(-np.arange(ny)) % ny][:, (-np.arange(half)) % nx]  # z_{-k} on the half plane
+    return 0.5 * ny * nx * amplitude[:, :half] * (mirrored + np.conj(noise[:, :half]))
 
 
 def cubic_weights(frac: float) -> np.ndarray:
     """Catmull-Rom (Keys, a = -1/2) weights of the samples at offsets -1, 0, 1, 2 for a point at
-    fractional position ``frac`` in [0, 1)."""
+    fractional position ``frac`` in [0, 1): the kernel earlier versions moved whole screens with
+    (kept for the tests that show what it lost)."""
     f2, f3 = frac * frac, frac * frac * frac
     return 0.5 * np.array([-f3 + 2 * f2 - frac, 3 * f3 - 5 * f2 + 2, -3 * f3 + 4 * f2 + frac, f3 - f2])
+
+
+def bspline_weights(frac: float) -> np.ndarray:
+    """Cubic B-spline weights of the coefficients at offsets -1, 0, 1, 2 for a point at fractional
+    position ``frac`` in [0, 1) (the samples must be B-spline coefficients: :func:`bspline_prefilter`)."""
+    g, f2, f3 = 1.0 - frac, frac * frac, frac * frac * frac
+    return np.array([g * g * g, 3 * f3 - 6 * f2 + 4, -3 * f3 + 3 * f2 + 3 * frac + 1, f3]) / 6.0
+
+
+def bspline_prefilter(fy_px, fx_px):
+    """The cubic B-spline prefilter ``1 / (B(f_y) B(f_x))``, ``B(f) = (2 + cos 2 pi f) / 3`` (f in
+    cycles per px): a periodic screen whose spectrum is multiplied by it holds the coefficients
+    whose B-spline passes through the screen's samples (cardinal cubic-spline interpolation)."""
+    b = lambda f: (2.0 + np.cos(2 * np.pi * f)) / 3.0
+    return 1.0 / (b(fy_px) * b(fx_px))
+
+
+def split_edge_per_px(tile_size: int) -> float:
+    """The edge (cycles per px) of the square that the big screens hold: the edge
+    ``(k + 1/2) / tile_size`` of the tiles' frequency cells nearest below SPLIT_CYCLES_PER_PX."""
+    return (np.floor(tile_size * SPLIT_CYCLES_PER_PX - 0.5) + 0.5) / tile_size
 
 
 def coherence_time_s(specs: list[LayerSpec], r0_m: float) -> float:
@@ -183,13 +265,17 @@ class ControllableBand:
 
 
 class FrozenLayer:
-    """One layer's frozen flow: a chain of independent periodic OPD screens (m, r0 = 1 m), each
-    moved by the wind and cross-faded into the next, so the pupil never sees a screen twice.
+    """One layer's frozen flow: a chain of independent periodic OPD screens (m, r0 = 1 m) holding
+    the low orders and a chain of small periodic tiles holding the high orders (module
+    docstring), each moved by the wind and cross-faded into the next, so the pupil never sees a
+    screen or a tile twice.
 
     Screen j is the main one during [j P, (j + 1) P) and fades in over the last FADE_FRACTION of
     the period before it; it is sampled at the offset ``-v (t - b_j)`` (pixels) from its birth
     ``b_j = (j - FADE_FRACTION) P``. ``P`` makes a screen's travel twice its short side along the
-    faster axis of the wind; its sides hold that travel plus the pupil."""
+    faster axis of the wind; its sides hold that travel plus the pupil. The tiles (2 n px a side)
+    follow the same rule with their own period, which makes a tile's travel while in use
+    (1 + FADE_FRACTION of it) its side minus the pupil along the faster axis."""
 
     def __init__(self, spec: LayerSpec, n_pupil: int, pixel_m: float, outer_scale_m: float,
                  power_scale, seed: tuple[int, ...]):
@@ -203,47 +289,152 @@ class FrozenLayer:
         travel = np.abs(self.velocity_px_per_s) * (1 + FADE_FRACTION) * (self.period_s if fastest > 0 else 0.0)
         self.shape = tuple(int(scipy.fft.next_fast_len(max(short, int(np.ceil(t)) + n_pupil + 8), real=False))
                            for t in travel)
+        self.tile_size = 2 * n_pupil
+        self.tile_period_s = (self.tile_size - n_pupil) / ((1 + FADE_FRACTION) * fastest) if fastest > 0 else np.inf
+        self.split_per_px = split_edge_per_px(self.tile_size)
         self._screens: dict[int, np.ndarray] = {}
+        self._tiles: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._screen_amplitude, self._tile_amplitude = None, None  # the same for every screen, tile: computed once
+
+    def _low(self, fy, fx):
+        """True inside the square the big screens hold (fy, fx in cycles per m)."""
+        edge = self.split_per_px / self.pixel_m
+        return (np.abs(fy) < edge) & (np.abs(fx) < edge)
+
+    def _scaled(self, fy, fx, band):
+        return band if self.power_scale is None else band * self.power_scale(fy, fx)
+
+    def _screen_power(self, fy, fx):
+        """The big screens' PSD factor: the low square, the frozen share, the B-spline prefilter."""
+        prefilter = bspline_prefilter(fy * self.pixel_m, fx * self.pixel_m)
+        return self._scaled(fy, fx, np.where(self._low(fy, fx), prefilter ** 2, 0.0))
+
+    def _tile_power(self, fy, fx):
+        """The tiles' PSD factor: outside the low square, the frozen share, no Nyquist row or column."""
+        nyquist = 0.5 / self.pixel_m
+        keep = ~self._low(fy, fx) & ~np.isclose(np.abs(fy), nyquist) & ~np.isclose(np.abs(fx), nyquist)
+        return self._scaled(fy, fx, keep.astype(float))
 
     def screen(self, j: int) -> np.ndarray:
-        """Screen j (float32 OPD, m at r0 = 1 m), drawn from its own seed."""
+        """Screen j (float32 B-spline coefficients of the low-order OPD, m at r0 = 1 m), drawn
+        from its own seed."""
         if j not in self._screens:
             for old in [i for i in self._screens if i < j - 1]:
                 del self._screens[old]
+            if self._screen_amplitude is None:
+                self._screen_amplitude = phase_screen_amplitude(self.shape, self.pixel_m, 1.0, self.outer_scale_m,
+                                                                self._screen_power).astype(np.float32)
             rng = np.random.default_rng(np.random.SeedSequence(self.seed + (j,)))
-            phase = make_phase_screen(self.shape, self.pixel_m, 1.0, self.outer_scale_m, rng, self.power_scale)
+            phase = coloured_screen(self._screen_amplitude, rng)
             self._screens[j] = (phase * R0_WAVELENGTH_M / (2 * np.pi)).astype(np.float32)
         return self._screens[j]
 
-    def active(self, t_s: float) -> list[tuple[int, float, np.ndarray]]:
-        """The screens seen at ``t_s``: (index j, weight, sampling offset (rows, cols) in px)."""
-        if not np.isfinite(self.period_s):
+    def tile(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Tile k: the real and imaginary parts (float32, (2 n, n + 1), ``rfft2`` layout) of the
+        half spectrum of its high-order OPD (m at r0 = 1 m), drawn from its own seed."""
+        if k not in self._tiles:
+            for old in [i for i in self._tiles if i < k - 1]:
+                del self._tiles[old]
+            if self._tile_amplitude is None:
+                self._tile_amplitude = phase_screen_amplitude((self.tile_size, self.tile_size), self.pixel_m, 1.0,
+                                                              self.outer_scale_m, self._tile_power)
+            rng = np.random.default_rng(np.random.SeedSequence(self.seed + (TILE_STREAM, k)))
+            # the rfft2 of make_phase_screen's draw from that seed, Nyquist row and column 0
+            spectrum = phase_screen_half_spectrum(self._tile_amplitude, rng) * (R0_WAVELENGTH_M / (2 * np.pi))
+            self._tiles[k] = (np.ascontiguousarray(spectrum.real, dtype=np.float32),
+                              np.ascontiguousarray(spectrum.imag, dtype=np.float32))
+        return self._tiles[k]
+
+    def _chain(self, t_s: float, period_s: float) -> list[tuple[int, float, np.ndarray]]:
+        if not np.isfinite(period_s):
             return [(0, 1.0, np.zeros(2))]
-        p = self.period_s
+        p = period_s
         j = int(np.floor(t_s / p))
         u = (t_s - (j + 1 - FADE_FRACTION) * p) / (FADE_FRACTION * p)
         pairs = [(j, 1.0)] if u < 0 else [(j, np.cos(0.5 * np.pi * u)), (j + 1, np.sin(0.5 * np.pi * u))]
         return [(i, w, -self.velocity_px_per_s * (t_s - (i - FADE_FRACTION) * p)) for i, w in pairs]
 
+    def active(self, t_s: float) -> list[tuple[int, float, np.ndarray]]:
+        """The screens seen at ``t_s``: (index j, weight, sampling offset (rows, cols) in px)."""
+        return self._chain(t_s, self.period_s)
+
+    def active_tiles(self, t_s: float) -> list[tuple[int, float, np.ndarray]]:
+        """The tiles seen at ``t_s``: (index k, weight, sampling offset (rows, cols) in px)."""
+        return self._chain(t_s, self.tile_period_s)
+
+    def moved(self, j: int, k: int, offset_px: np.ndarray) -> np.ndarray:
+        """Screen j plus tile k (the whole spectrum), the (n, n) block at the sub-pixel offset."""
+        return shifted(self.screen(j), offset_px, self.n) + fourier_shifted(self.tile(k), offset_px, self.n)
+
     def opd_m(self, t_s: float) -> np.ndarray:
-        """OPD (m, r0 = 1 m) on the (n, n) pupil pixels at ``t_s`` (cubic interpolation, plain
-        numpy: the reference of the fused kernel of :meth:`Atmosphere.opd_m`)."""
+        """OPD (m, r0 = 1 m) on the (n, n) pupil pixels at ``t_s`` (plain numpy, screen by screen
+        and tile by tile: the reference of the fused kernels of :meth:`Atmosphere.opd_m`)."""
         total = np.zeros((self.n, self.n))
         for j, weight, offset in self.active(t_s):
             total += weight * shifted(self.screen(j), offset, self.n)
+        for k, weight, offset in self.active_tiles(t_s):
+            total += weight * fourier_shifted(self.tile(k), offset, self.n)
         return total
 
 
-def shifted(screen: np.ndarray, offset_px: np.ndarray, n: int) -> np.ndarray:
+def shifted(screen: np.ndarray, offset_px: np.ndarray, n: int, weights=bspline_weights) -> np.ndarray:
     """The (n, n) block of the periodic ``screen`` starting at the sub-pixel ``offset_px`` (rows,
-    cols), cubic convolution."""
+    cols), separable 4-tap convolution with ``weights`` (:func:`bspline_weights`: ``screen``
+    holds B-spline coefficients; :func:`cubic_weights`: the Catmull-Rom kernel of earlier
+    versions, on the samples themselves)."""
     start = np.floor(offset_px).astype(int)
     frac = offset_px - start
     ny, nx = screen.shape
     block = screen[np.ix_(np.arange(start[0] - 1, start[0] + n + 2) % ny, np.arange(start[1] - 1, start[1] + n + 2) % nx)]
-    wx, wy = cubic_weights(frac[1]), cubic_weights(frac[0])
+    wx, wy = weights(frac[1]), weights(frac[0])
     along_x = sum(wx[i] * block[:, i:i + n] for i in range(4))
     return sum(wy[i] * along_x[i:i + n] for i in range(4))
+
+
+def fourier_shifted(tile: tuple[np.ndarray, np.ndarray], offset_px: np.ndarray, n: int) -> np.ndarray:
+    """The (n, n) block starting at the sub-pixel ``offset_px`` (rows, cols) of the periodic tile
+    whose half spectrum is ``tile`` (real part, imaginary part): translated exactly, by the
+    phase ramp ``exp(2 pi i f.s)`` (plain numpy, the reference of ``add_tiles``)."""
+    re, im = tile
+    size = re.shape[0]
+    fy, fx = scipy.fft.fftfreq(size)[:, None], scipy.fft.rfftfreq(size)[None, :]
+    ramp = np.exp(2j * np.pi * (fy * offset_px[0] + fx * offset_px[1]))
+    return scipy.fft.irfft2((re + 1j * im.astype(float)) * ramp, s=(size, size))[:n, :n]
+
+
+class TileTransform:
+    """The frame's sum of translated tile spectra and its one inverse real FFT (FFTW when
+    installed, planned once with FFTW_ESTIMATE as :mod:`e2e.fft` plans, scipy.fft otherwise).
+    It holds nothing from one frame to the next, so a copy is a new one."""
+
+    def __init__(self, size: int):
+        self.size = size
+        half = (size, size // 2 + 1)
+        self.re, self.im = np.zeros(half, np.float32), np.zeros(half, np.float32)
+        self.spectrum = fft.empty(half, np.complex64)
+        self.field = fft.empty((size, size), np.float32)
+        self._plan = None
+        if fft.HAVE_FFTW:  # pragma: no cover - depends on the environment
+            self._plan = fft.pyfftw.FFTW(self.spectrum, self.field, axes=(0, 1), direction="FFTW_BACKWARD",
+                                         flags=("FFTW_ESTIMATE",), threads=1)
+
+    def __deepcopy__(self, memo):
+        new = TileTransform(self.size)
+        memo[id(self)] = new
+        return new
+
+    def __call__(self, tiles_re, tiles_im, row0, col0, frac_row, frac_col, weight) -> np.ndarray:
+        """The (size, size) field: the sum of the weighted tiles at their offsets."""
+        self.re.fill(0.0)
+        self.im.fill(0.0)
+        add_tiles(tiles_re, tiles_im, row0, col0, frac_row, frac_col, weight, self.re, self.im)
+        if self._plan is not None:  # pragma: no cover - depends on the environment
+            pack_complex(self.re, self.im, 1.0 / self.size ** 2, self.spectrum)  # FFTW does not normalise
+            self._plan.execute()
+        else:
+            pack_complex(self.re, self.im, 1.0, self.spectrum)
+            self.field[...] = scipy.fft.irfft2(self.spectrum, s=(self.size, self.size))
+        return self.field
 
 
 def wind_matched_times_s(specs: list[LayerSpec], tau0_s: float):
@@ -394,6 +585,13 @@ class Atmosphere:
         self._slot_of = np.zeros(len(self.layers), dtype=np.int64)  # screen index held in each slot 0
         self._slots = List([layer.screen(j) for layer in self.layers for j in (0, 1)])  # for the kernel
         self._shapes = np.array([layer.shape for layer in self.layers for _ in (0, 1)])
+        self._tile_period = np.array([layer.tile_period_s for layer in self.layers])
+        self._tile_geometry = tuple(np.zeros_like(a) for a in self._geometry)
+        self._tile_of = np.zeros(len(self.layers), dtype=np.int64)  # tile index held in each slot 0
+        tiles = [layer.tile(k) for layer in self.layers for k in (0, 1)]
+        self._tiles_re, self._tiles_im = List([t[0] for t in tiles]), List([t[1] for t in tiles])
+        self._tile_shapes = np.full((m, 2), 2 * n_pupil, dtype=np.int64)
+        self._tile_transform = TileTransform(2 * n_pupil)
 
     def __deepcopy__(self, memo):
         """A copy with the same future (the paired protocol forks the sky): the evolving part's
@@ -401,17 +599,24 @@ class Atmosphere:
         new = self.__class__.__new__(self.__class__)
         memo[id(self)] = new
         for layer in self.layers:
-            for screen in layer._screens.values():
-                memo[id(screen)] = screen
+            shared = [*layer._screens.values(), *(a for tile in layer._tiles.values() for a in tile),
+                      layer._screen_amplitude, layer._tile_amplitude]  # never written
+            for array in shared:
+                memo[id(array)] = array
+            for tile in layer._tiles.values():
+                memo[id(tile)] = tile
+        typed = ("_slots", "_tiles_re", "_tiles_im")  # numba lists of shared screens: rebuilt
         for key, value in self.__dict__.items():
-            if key != "_slots":
+            if key not in typed:
                 setattr(new, key, copy.deepcopy(value, memo))
-        new._slots = List([screen for screen in self._slots])
+        for key in typed:
+            setattr(new, key, List([array for array in getattr(self, key)]))
         return new
 
     def frozen_opd_m(self, t_s: float) -> np.ndarray:
-        """The frozen-flow OPD (m, r0 = 1 m) at ``t_s``, every screen in one kernel call (the
-        weights and offsets of :meth:`FrozenLayer.active`, for all layers at once)."""
+        """The frozen-flow OPD (m, r0 = 1 m) at ``t_s``: every screen in one kernel call, every
+        tile in one sum of spectra and one inverse FFT (the weights and offsets of
+        :meth:`FrozenLayer.active` and :meth:`FrozenLayer.active_tiles`, for all layers at once)."""
         g = self._geometry
         frozen_geometry(t_s, self._period, self._velocity, self._weights, self._shapes, FADE_FRACTION, *g)
         j = g[-1]
@@ -420,8 +625,18 @@ class Atmosphere:
                 layer = self.layers[i]
                 self._slots[2 * i], self._slots[2 * i + 1] = layer.screen(int(j[i])), layer.screen(int(j[i]) + 1)
                 self._slot_of[i] = j[i]
+        h = self._tile_geometry
+        frozen_geometry(t_s, self._tile_period, self._velocity, self._weights, self._tile_shapes, FADE_FRACTION, *h)
+        k = h[-1]
+        if not np.array_equal(k, self._tile_of):  # a layer moved on to its next tile
+            for i in np.flatnonzero(k != self._tile_of):
+                layer = self.layers[i]
+                for s in (0, 1):
+                    self._tiles_re[2 * i + s], self._tiles_im[2 * i + s] = layer.tile(int(k[i]) + s)
+                self._tile_of[i] = k[i]
         total = np.zeros((self.n, self.n))
         add_layers(self._slots, *g[:-1], total)
+        total += self._tile_transform(self._tiles_re, self._tiles_im, *h[:-1])[:self.n, :self.n]
         return total
 
     def opd_m(self, t_s: float) -> np.ndarray:

@@ -1,10 +1,16 @@
 """Turbulence against its known answers: von Karman structure function, frozen flow, seeing."""
+import copy
+
 import numpy as np
 import pytest
+import scipy.fft
+from numba.typed import List
 
-from e2e.atmosphere import (FADE_FRACTION, KAON303, Atmosphere, FrozenLayer, LayerSpec, SeeingSeries,
-                            coherence_time_s, cubic_weights, layer_specs, make_phase_screen, von_karman_psd,
-                            von_karman_structure_function)
+from e2e._kernels import add_tiles, add_tiles_numpy
+from e2e.atmosphere import (FADE_FRACTION, KAON303, Atmosphere, ControllableBand, FrozenLayer, LayerSpec,
+                            SeeingSeries, bspline_prefilter, bspline_weights, coherence_time_s, cubic_weights,
+                            fourier_shifted, layer_specs, make_phase_screen, phase_screen_amplitude,
+                            phase_screen_half_spectrum, shifted, von_karman_psd, von_karman_structure_function)
 from e2e.config import AtmosphereConfig
 from e2e.config.system import KAON303_DIRECTIONS_DEG
 
@@ -45,9 +51,10 @@ def test_phase_screen_structure_function_matches_von_karman(rng):
 
 
 def test_moving_layer_keeps_the_structure_function():
-    """The frozen-flow layer, sampled at sub-pixel offsets through the cubic kernel and across the
-    cross-fades of its screen chain, still has the von Karman statistics at the separations the
-    DM and WFS see (>= 2 px)."""
+    """The frozen-flow layer, its low orders sampled at sub-pixel offsets through the B-spline
+    kernel and its high orders translated exactly in Fourier space, across the cross-fades of its
+    screen and tile chains, still has the von Karman statistics at the separations the DM and
+    WFS see (>= 2 px): the two parts partition the spectrum."""
     n, dx, L0 = 64, 10.95 / 64, 20.0
     samples = []
     for seed in range(4):
@@ -86,18 +93,74 @@ def test_frozen_flow_translates_the_screen_by_the_wind():
     np.testing.assert_allclose(b[2:], a[:-2], atol=1e-6 * np.abs(a).max())
 
 
+def whitened_correlation(a: np.ndarray, b: np.ndarray, sigma: np.ndarray) -> tuple[float, int]:
+    """Correlation of two spectra divided by their standard deviation ``sigma`` (where it is not
+    0): independent draws give ~N(0, 1 / cells); the number of cells."""
+    keep = sigma > 0
+    za, zb = a[keep] / sigma[keep], b[keep] / sigma[keep]
+    return float(np.real(np.vdot(za, zb)) / np.sqrt(np.vdot(za, za).real * np.vdot(zb, zb).real)), int(keep.sum())
+
+
 def test_screen_chain_cross_fades_with_unit_power_and_independent_screens():
     layer = FrozenLayer(LayerSpec(0.0, 1.0, 29.0, 52.5), 32, 0.137, 5.0, None, (3,))
-    p = layer.period_s
-    for t in np.linspace(0.0, 5 * p, 397):
-        active = layer.active(t)
-        assert sum(w * w for _, w, _ in active) == pytest.approx(1.0)
-        assert len(active) == (2 if (t / p) % 1 >= 1 - FADE_FRACTION else 1)
-    a, b = (np.diff(layer.screen(j), axis=1).ravel() for j in (0, 1))  # the differences: many independent samples
-    assert abs(np.corrcoef(a, b)[0, 1]) < 0.02
-    # while a screen is seen, it moves less than its own size minus the pupil: never seen twice
-    travel = np.abs(layer.velocity_px_per_s) * (1 + FADE_FRACTION) * p
+    for p, chain in ((layer.period_s, layer.active), (layer.tile_period_s, layer.active_tiles)):
+        for t in np.linspace(0.0, 5 * p, 397):
+            active = chain(t)
+            assert sum(w * w for _, w, _ in active) == pytest.approx(1.0)
+            assert len(active) == (2 if (t / p) % 1 >= 1 - FADE_FRACTION else 1)
+    # screens 0 and 1, tiles 0 and 1: independent draws (their Fourier coefficients, whitened;
+    # half of the cells are the other half's conjugates)
+    screens = [scipy.fft.fft2(layer.screen(j)) for j in (0, 1)]
+    corr, cells = whitened_correlation(*screens, layer._screen_amplitude)
+    assert abs(corr) < 4 / np.sqrt(cells / 2)
+    tiles = [re + 1j * im for re, im in (layer.tile(0), layer.tile(1))]
+    half = layer._tile_amplitude[:, :layer.tile_size // 2 + 1]
+    corr, cells = whitened_correlation(*tiles, half)
+    assert abs(corr) < 4 / np.sqrt(cells / 2)
+    assert whitened_correlation(*(re + 1j * im for re, im in (layer.tile(0), layer.tile(0))), half)[0] == 1.0
+    # while a screen is seen, it moves less than its own size minus the pupil: never seen twice;
+    # a tile moves its side minus the pupil along the faster axis
+    travel = np.abs(layer.velocity_px_per_s) * (1 + FADE_FRACTION) * layer.period_s
     assert np.all(travel + 32 < np.array(layer.shape))
+    tile_travel = np.abs(layer.velocity_px_per_s).max() * (1 + FADE_FRACTION) * layer.tile_period_s
+    assert tile_travel + 32 == pytest.approx(layer.tile_size)
+
+
+def test_screens_and_tiles_are_pure_functions_of_the_seed_and_their_index():
+    """Screen j and tile k of a layer do not depend on what was drawn before (any order, any
+    copy); a tile is the rfft2 of the screen make_phase_screen draws from the same seed."""
+    spec = LayerSpec(0.0, 1.0, 20.0, 30.0)
+    a, b = (FrozenLayer(spec, 24, 0.3, 10.0, None, (7, 2)) for _ in range(2))
+    for k in (5, 0, 3):
+        b.tile(k), b.screen(k)
+    for k in (0, 3, 5):
+        np.testing.assert_array_equal(a.tile(k)[0], b.tile(k)[0])
+        np.testing.assert_array_equal(a.screen(k), b.screen(k))
+    assert not np.array_equal(a.tile(0)[0], a.tile(1)[0])
+    power = lambda fy, fx: np.where(np.abs(fx) > 1.0, 1.0, 0.3)
+    amplitude = phase_screen_amplitude((48, 40), 0.1, 1.0, 20.0, power)
+    direct = scipy.fft.rfft2(make_phase_screen((48, 40), 0.1, 1.0, 20.0, np.random.default_rng(3), power))
+    np.testing.assert_allclose(phase_screen_half_spectrum(amplitude, np.random.default_rng(3)), direct,
+                               rtol=0, atol=1e-12 * np.abs(direct).max())
+
+
+def test_screens_and_tiles_partition_the_spectrum():
+    """Every frequency is in the big screens or in the tiles, not both (the tiles' Nyquist row
+    and column excepted), the frozen share applied to both; on the reference 80-px pupil the
+    square the big screens hold is the DM's controllable band (and its centre)."""
+    n, dx = 80, 10.95 / 80
+    band = ControllableBand(0.5 / 0.56, 1.0 / (2 * n * dx))
+    share = lambda fy, fx: np.where(band.contains(fy, fx), 0.3, 1.0)
+    layer = FrozenLayer(LayerSpec(0.0, 1.0, 10.0, 0.0), n, dx, 20.0, share, (1,))
+    assert layer.split_per_px == pytest.approx((len(band.frequencies) // 2 + 0.5) * band.step * dx)
+    for size in (layer.tile_size, 997):
+        fy, fx = scipy.fft.fftfreq(size, dx)[:, None], scipy.fft.fftfreq(size, dx)[None, :]
+        screens = layer._screen_power(fy, fx) / bspline_prefilter(fy * dx, fx * dx) ** 2
+        tiles = layer._tile_power(fy, fx)
+        nyquist = np.isclose(np.abs(fy) * dx, 0.5) | np.isclose(np.abs(fx) * dx, 0.5)
+        np.testing.assert_allclose((screens + tiles)[~nyquist], np.broadcast_to(share(fy, fx), screens.shape)[~nyquist])
+        assert np.all((screens == 0) | (tiles == 0))
+        assert np.all(tiles[nyquist] == 0)
 
 
 def test_turbulence_never_repeats():
@@ -198,24 +261,139 @@ def test_coherence_time_of_kaon303():
     assert coherence_time_s(specs, 0.20) == pytest.approx(3.48e-3, rel=0.01)
 
 
-def test_cubic_weights_interpolate_polynomials_exactly():
+def kernel_power(weights, f: float, frac: float, prefilter: bool) -> float:
+    """|H|^2 of a 4-tap kernel at f cycles per pixel along one axis, for the fractional offset
+    ``frac`` (the B-spline with its prefilter: cardinal spline interpolation)."""
+    h = sum(wk * np.exp(2j * np.pi * f * k) for wk, k in zip(weights(frac), (-1, 0, 1, 2)))
+    return float(abs(h / (bspline_prefilter(f, 0.0) ** -1 if prefilter else 1.0)) ** 2)
+
+
+def test_bspline_weights_interpolate_and_are_exact_at_integer_offsets(rng):
     for frac in (0.0, 0.25, 0.5, 0.9):
-        w = cubic_weights(frac)
+        w = bspline_weights(frac)
         x = np.array([-1.0, 0.0, 1.0, 2.0])
         assert w.sum() == pytest.approx(1.0)
         assert w @ x == pytest.approx(frac)  # linear functions are reproduced
-        assert w @ x ** 2 == pytest.approx(frac ** 2)  # Catmull-Rom is exact for quadratics
+        assert np.all(w >= 0)
+    # a periodic screen prefiltered in Fourier space, sampled at integer offsets, is the screen
+    screen = rng.standard_normal((40, 36))
+    fy, fx = scipy.fft.fftfreq(40)[:, None], scipy.fft.fftfreq(36)[None, :]
+    coefficients = scipy.fft.ifft2(scipy.fft.fft2(screen) * bspline_prefilter(fy, fx)).real
+    for offset in ((0, 0), (7, -3), (39, 35)):
+        expected = np.roll(screen, (-offset[0], -offset[1]), axis=(0, 1))[:24, :24]
+        np.testing.assert_allclose(shifted(coefficients, np.array(offset, float), 24), expected, atol=1e-12)
 
 
-def test_cubic_shift_keeps_power_at_the_dm_control_radius():
-    """The docstring's claim: at 1/8 cycle per pixel the worst (half-pixel) shift keeps > 97 % of
-    the power, where linear interpolation keeps 85 %."""
-    f = 1 / 8
-    w = cubic_weights(0.5)
-    h = sum(wk * np.exp(-2j * np.pi * f * k) for wk, k in zip(w, (-1, 0, 1, 2)))
-    assert abs(h) ** 2 > 0.97
-    linear = abs(0.5 + 0.5 * np.exp(-2j * np.pi * f)) ** 2
-    assert linear < 0.86
+def test_bspline_keeps_the_power_in_the_big_screens_square_where_catmull_rom_did_not():
+    """The module docstring's numbers: at every fractional offset the B-spline kernel keeps the
+    power within 0.21 % on the sides of the square the big screens hold (19.5/160 cycle per
+    pixel) and 0.41 % at its corner; the Catmull-Rom kernel of earlier versions lost 3.0 % at that
+    corner, and on the diagonal at a half-pixel offset 3 % at the DM's cutoff (1/8 cycle per
+    pixel), 39 % at 20 lambda/D and 96 % at 32 lambda/D (per axis 1/4 and 0.4 cycle per pixel)."""
+    edge = 19.5 / 160
+    fracs = np.linspace(0.0, 1.0, 201)[:-1]
+    side = min(kernel_power(bspline_weights, edge, s, True) for s in fracs)
+    assert 1 - 0.0021 < side < 1 - 0.002
+    assert side ** 2 > 1 - 0.0042
+    catmull = min(kernel_power(cubic_weights, edge, s, False) for s in fracs)
+    assert catmull ** 2 < 0.97
+    lost = [1 - kernel_power(cubic_weights, f, 0.5, False) ** 2 for f in (1 / 8, 1 / 4, 0.4)]
+    np.testing.assert_allclose(lost, [0.033, 0.39, 0.96], atol=0.005)
+
+
+def radial_power_ratio(move, sources, offsets: np.ndarray, n: int) -> np.ndarray:
+    """Moved against unmoved, per radial bin up to the Nyquist frequency: the summed (Hann-
+    windowed) power spectra of the (n, n) blocks ``move(source, s)`` at the sub-pixel offsets s,
+    over the sum of those at the integer offsets around s, weighted bilinearly (which cancels
+    the first-order change of the window's content, so that the ratio of an exact translation
+    is 1 within 1e-3 on a few hundred blocks); bins of width 1 / n centred on k / n, k = 1..n/2."""
+    window = np.outer(np.hanning(n), np.hanning(n))
+    f = np.fft.fftfreq(n)
+    radius = np.hypot(f[:, None], f[None, :])
+    index = np.rint(radius * n).astype(int) - 1
+    keep = (index >= 0) & (radius <= 0.5)
+
+    def power(block):
+        return np.bincount(index[keep], (np.abs(np.fft.fft2(block * window)) ** 2)[keep], n // 2)
+    moved, unmoved = np.zeros(n // 2), np.zeros(n // 2)
+    for source in sources:
+        for s in offsets:
+            start, frac = np.floor(s), s - np.floor(s)
+            moved += power(move(source, s))
+            for corner in ((0, 0), (0, 1), (1, 0), (1, 1)):
+                weight = np.prod(np.where(corner, frac, 1 - frac))
+                if weight > 0:
+                    unmoved += weight * power(move(source, start + corner))
+    return moved / unmoved
+
+
+@pytest.mark.parametrize("offsets", ["random", "half-pixel diagonal"])
+def test_moved_screens_keep_their_power_spectrum_up_to_nyquist(offsets):
+    """Issue 18: the frozen flow moved by any sub-pixel offset keeps the power of the unmoved
+    screens within 1 % in every radial bin up to the pupil grid's Nyquist frequency, on the
+    reference 80-px pupil: 3 layers, 2 big screens and 16 tiles each, 4 offsets per tile
+    (random ones, one of them on the half-pixel diagonal; or all on it). Measured: worst bin
+    0.9986 (random) and 0.9987 / 1.0013 (half-pixel diagonal), the statistical spread of 48 tiles
+    in the last two bins; elsewhere within 0.1 %, the B-spline's loss at 0.10-0.13 cycle per
+    pixel. The Catmull-Rom kernel of earlier versions on the whole spectrum, broken on purpose:
+    on the same fractional offsets it keeps 26 % of the power at Nyquist (7 % on the half-pixel
+    diagonal) and fails the criterion from 0.125 cycle per pixel on."""
+    n, dx = 80, 10.95 / 80
+    rng = np.random.default_rng(18)
+    s = rng.uniform(-30.0, 50.0, (4, 2))
+    s[0] = np.floor(s[0]) + 0.5
+    if offsets != "random":
+        s = np.floor(s) + 0.5
+    layers = [FrozenLayer(LayerSpec(0.0, 1.0, 10.0, 30.0 + 50 * i), n, dx, 20.0, None, (i,)) for i in range(3)]
+    sources = [(layer, k % 2, k) for layer in layers for k in range(16)]  # (layer, screen, tile)
+    ratio = radial_power_ratio(lambda src, offset: src[0].moved(src[1], src[2], offset), sources, s, n)
+    assert np.abs(ratio - 1).max() < 0.01
+    screens = [make_phase_screen((256, 256), dx, 1.0, 20.0, np.random.default_rng(i)) for i in range(6)]
+    old = radial_power_ratio(lambda screen, offset: shifted(screen, offset, n, cubic_weights), screens,
+                             np.concatenate([s + 7 * i for i in range(6)]), n)
+    assert np.abs(old - 1).max() > 0.4
+    first_failing = (np.argmax(np.abs(old - 1) > 0.01) + 1) / n
+    assert first_failing <= 0.15
+
+
+def test_tiles_move_exactly(rng):
+    """The Fourier translation of a tile: an integer offset is the same tile moved by whole
+    pixels; moving by a, then by b, is moving by a + b; the fused kernel is its numpy reference."""
+    layer = FrozenLayer(LayerSpec(0.0, 1.0, 10.0, 20.0), 24, 0.3, 10.0, None, (5,))
+    tile, size = layer.tile(0), layer.tile_size
+    whole = fourier_shifted(tile, np.zeros(2), size)
+    for m in ((0, 0), (3, -7), (47, 13)):
+        np.testing.assert_allclose(fourier_shifted(tile, np.array(m, float), 24),
+                                   np.roll(whole, (-m[0], -m[1]), axis=(0, 1))[:24, :24], atol=1e-6 * np.abs(whole).max())
+    a, b = np.array([0.37, -5.81]), np.array([12.5, 0.5])
+    once = scipy.fft.rfft2(fourier_shifted(tile, a, size))
+    np.testing.assert_allclose(fourier_shifted((once.real, once.imag), b, 24), fourier_shifted(tile, a + b, 24),
+                               atol=1e-6 * np.abs(whole).max())
+    # the layer moved by whole pixels: screen and tile together
+    np.testing.assert_allclose(layer.moved(0, 0, np.array([2.0, 3.0]))[:20, :20],
+                               layer.moved(0, 0, np.zeros(2))[2:22, 3:23], atol=1e-6 * np.abs(whole).max())
+    # the fused kernel: random spectra, offsets and weights (one of them 0)
+    spectra = [rng.standard_normal((2, 16, 9)).astype(np.float32) for _ in range(3)]
+    re, im = List([x[0] for x in spectra]), List([x[1] for x in spectra])
+    row0, col0 = np.array([0, 5, 15]), np.array([3, 0, 9])
+    frac_row, frac_col, weight = np.array([0.5, 0.1, 0.99]), np.array([0.25, 0.5, 0.0]), np.array([0.7, 0.0, 1.3])
+    acc_re, acc_im = np.ones((16, 9), np.float32), np.zeros((16, 9), np.float32)
+    add_tiles(re, im, row0, col0, frac_row, frac_col, weight, acc_re, acc_im)
+    expected = 1.0 + add_tiles_numpy(re, im, row0, col0, frac_row, frac_col, weight)
+    np.testing.assert_allclose(acc_re + 1j * acc_im, expected, atol=2e-6 * np.abs(expected).max())
+
+
+def test_a_copy_of_the_atmosphere_has_the_same_future():
+    """The paired protocol forks the sky: the copy's frames are the original's, bit for bit,
+    across screen and tile changes."""
+    cfg = AtmosphereConfig(wind_speed_scale=2.0)
+    atm = Atmosphere(cfg, 24, 10.95, np.random.default_rng(8), control_limit_per_m=0.5 / 0.56)
+    atm.opd_m(0.0)
+    fork = copy.deepcopy(atm)
+    times = np.arange(0.001, 1.2, 0.037)
+    first = [atm.opd_m(t) for t in times]
+    for t, frame in zip(times, first):
+        np.testing.assert_array_equal(fork.opd_m(t), frame)
 
 
 def test_kaon303_profile_and_wind_scaling():
@@ -247,8 +425,12 @@ def test_psd_normalisation():
 
 
 def test_fused_atmosphere_equals_the_sum_of_its_layers(rng):
+    """The fused kernels (B-spline screens, every tile summed in Fourier space, one inverse FFT)
+    against the layers' plain numpy sums, screen by screen and tile by tile."""
     cfg = AtmosphereConfig(wind_direction_deg=[10.0 * i for i in range(7)], frozen_fraction=1.0)
     atm = Atmosphere(cfg, 24, 10.95, rng, control_limit_per_m=0.5 / 0.56)
-    for t in (0.0, 0.0137, 0.5, 3.3, 7.9):  # 3.3 s and 7.9 s: some layers cross-fade their screens
+    times = (0.0, 0.0137, 0.5, 1.23, 3.3, 7.9)  # 3.3 s and 7.9 s: some layers cross-fade their screens
+    assert sum(len(layer.active_tiles(t)) == 2 for layer in atm.layers for t in times) >= 3  # and tiles
+    for t in times:
         direct = sum(np.sqrt(s.cn2_fraction) * layer.opd_m(t) for s, layer in zip(atm.specs, atm.layers))
         np.testing.assert_allclose(atm.opd_m(t), direct * 0.2 ** (-5 / 6), rtol=1e-5, atol=1e-12)
