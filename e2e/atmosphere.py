@@ -66,8 +66,12 @@ used before for the whole spectrum lost, on the diagonal at a half-pixel offset,
 power at the DM's cutoff, 39 % at 20 lambda/D and 96 % at 32 lambda/D, and the loss changed
 with the offset, so the power beyond the DM (which aliases into the pyramid WFS) flickered at
 the rate the wind crosses pixels (tested: moved against unmoved screens, radial power spectra up
-to Nyquist; docs/SOURCES.md). On the quickstart sky (7 layers, winds doubled, 80 px) the
-frozen part costs ~0.4 ms per frame, single-threaded, against ~0.25 ms before.
+to Nyquist; docs/SOURCES.md). On the quickstart sky (7 layers, winds doubled, 80 px,
+single-threaded, medians of 8 interleaved runs of 3000 frames on a shared 2-core machine) the
+frozen part costs 0.40 ms per frame against 0.21 ms with the Catmull-Rom kernel alone, and
+``Atmosphere.opd_m`` 0.56 ms against 0.33 ms; a big screen is drawn twice as fast as before (its
+colouring is computed once per layer), a tile in ~1 ms (no transform: its half spectrum is drawn
+directly).
 
 All screens are drawn at r0 = 1 m at 500 nm and scaled by ``r0(t)**(-5/6)`` each frame, so the
 seeing can follow a DIMM-like time series. OPD is achromatic: metres.
