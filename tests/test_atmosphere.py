@@ -358,7 +358,9 @@ def test_moved_screens_keep_their_power_spectrum_up_to_nyquist(offsets):
 
 def test_tiles_move_exactly(rng):
     """The Fourier translation of a tile: an integer offset is the same tile moved by whole
-    pixels; moving by a, then by b, is moving by a + b; the fused kernel is its numpy reference."""
+    pixels; moving by a, then by b, is moving by a + b; the fused kernel is its numpy reference.
+    A layer moved by whole pixels (screen and tile) is the same layer, the big screen the
+    low-order screen drawn without the prefilter."""
     layer = FrozenLayer(LayerSpec(0.0, 1.0, 10.0, 20.0), 24, 0.3, 10.0, None, (5,))
     tile, size = layer.tile(0), layer.tile_size
     whole = fourier_shifted(tile, np.zeros(2), size)
@@ -372,6 +374,13 @@ def test_tiles_move_exactly(rng):
     # the layer moved by whole pixels: screen and tile together
     np.testing.assert_allclose(layer.moved(0, 0, np.array([2.0, 3.0]))[:20, :20],
                                layer.moved(0, 0, np.zeros(2))[2:22, 3:23], atol=1e-6 * np.abs(whole).max())
+    # a big screen at integer offsets is the low-order screen itself (its B-spline prefilter undone)
+    rng_0 = np.random.default_rng(np.random.SeedSequence(layer.seed + (0,)))
+    low = make_phase_screen(layer.shape, layer.pixel_m, 1.0, layer.outer_scale_m, rng_0,
+                            lambda fy, fx: layer._low(fy, fx).astype(float)) * 500e-9 / (2 * np.pi)
+    for m in ((0, 0), (5, -3), (layer.shape[0] - 2, 7)):
+        np.testing.assert_allclose(shifted(layer.screen(0), np.array(m, float), 24),
+                                   np.roll(low, (-m[0], -m[1]), axis=(0, 1))[:24, :24], atol=1e-5 * np.abs(low).max())
     # the fused kernel: random spectra, offsets and weights (one of them 0)
     spectra = [rng.standard_normal((2, 16, 9)).astype(np.float32) for _ in range(3)]
     re, im = List([x[0] for x in spectra]), List([x[1] for x in spectra])
