@@ -136,15 +136,20 @@ def _run(overrides, seconds=0.25):
 
 
 @pytest.mark.parametrize("mode", ["sky", "dm"])
-@pytest.mark.parametrize("frozen_fraction", [1.0, 0.3])
-def test_residual_grows_with_wind_speed(mode, frozen_fraction):
-    """Servo-lag: a 6x faster wind gives the controlled modes (CL_filt) about 3x the residual
-    (measured 3.1-3.5x; the open loop would not change). The tiny DM's fitting error dominates
-    the true residual, which is therefore not a servo-lag measure here."""
+@pytest.mark.parametrize("frozen_fraction, evolution, low, high", [
+    (1.0, "slow", 2.7, 4.5), (0.3, "wind_matched_ar1", 2.5, 4.5), (0.3, "slow", 1.6, 2.6)])
+def test_residual_grows_with_wind_speed(mode, frozen_fraction, evolution, low, high):
+    """Servo-lag: a 6x faster wind gives the controlled modes (CL_filt) about 3x the residual where
+    all the controllable power follows the wind (pure frozen flow: measured 3.2x; the wind-matched
+    AR(1), which decorrelates as fast as the wind by construction: 2.7-2.8x), but only about 2x on
+    the default slow sky, where 70 % of it boils in place whatever the wind (measured 2.0-2.2x).
+    The open loop would not change. The tiny DM's fitting error dominates the true residual,
+    which is therefore not a servo-lag measure here."""
     common = {"calibration": {"calibrated_modes": 60}, "controller": {"num_modes": 55}}
-    slow = _run({"atmosphere": {"mode": mode, "wind_speed_scale": 0.5, "frozen_fraction": frozen_fraction}, **common})
-    fast = _run({"atmosphere": {"mode": mode, "wind_speed_scale": 3.0, "frozen_fraction": frozen_fraction}, **common})
-    assert fast["cl_filt_nm_median"] > 2.7 * slow["cl_filt_nm_median"]
+    atm = {"mode": mode, "frozen_fraction": frozen_fraction, "evolution": evolution}
+    slow = _run({"atmosphere": {**atm, "wind_speed_scale": 0.5}, **common})
+    fast = _run({"atmosphere": {**atm, "wind_speed_scale": 3.0}, **common})
+    assert low * slow["cl_filt_nm_median"] < fast["cl_filt_nm_median"] < high * slow["cl_filt_nm_median"]
 
 
 def test_full_residual_is_at_least_the_filtered_one():
@@ -153,12 +158,13 @@ def test_full_residual_is_at_least_the_filtered_one():
 
 
 def test_too_high_a_gain_is_reported_as_unstable():
-    """g = 3 (gain margin 1.43 / 3 = 0.48): the residual runs away and the loop stops. At g = 2.5
+    """g = 3.5 (gain margin 1.43 / 3.5 = 0.41): the residual runs away and the loop stops (at g = 3
+    some skies hold it in a limit cycle instead, as at 2.5: two of three seeds diverge). At g = 2.5
     (margin 0.57) the loop is unstable too, but the PyWFS's optical gain drops at residuals of a
     radian, so it settles in a limit cycle at 1.5 times the open-loop residual (measured on the
     KL basis; the Zernike one ran away), below the 3x of the detector: its summary says it (gain
     margin below 1, controlled-loop spectral radius 1.32)."""
-    cfg = config_from_dict(tiny_dict(controller={"gain": 3.0}, loop={"seconds": 1.0, "divergence_frames": 100}))
+    cfg = config_from_dict(tiny_dict(controller={"gain": 3.5}, loop={"seconds": 1.0, "divergence_frames": 100}))
     with pytest.raises(LoopDivergedError, match="diverged"):
         simulate(cfg)
     cfg = config_from_dict(tiny_dict(controller={"gain": 2.5}, loop={"seconds": 0.3, "divergence_frames": 100}))
