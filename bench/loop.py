@@ -190,7 +190,7 @@ def summarise(cfg, system, ours_all: dict, hcipy_all: dict) -> dict:
         "hcipy_frame_ms_median_one_blas_thread": hcipy_all["one"]["total_median_ms"],
         "hcipy_stages_ms": {k: v for k, v in hcipy_best.items() if k != "total_median_ms"},
         "our_fft_size": system.wfs.optics.n_fft,
-        "rcond": cfg.calibration.rcond,
+        "rcond": cfg.calibration.effective_rcond,
     }
 
 
@@ -205,8 +205,9 @@ def main() -> None:
     base = load_config(args.config)
     setups = {}
     for steps in (int(s) for s in args.steps.split(",")):
-        # 12 points: the reconstructor truncation that is best for them (calibration.rcond)
-        rcond = base.calibration.rcond if steps >= 32 else 0.1
+        # 12 points: the Zernike reconstructor's truncation that is best for them (calibration.rcond);
+        # the KL basis needs none at either
+        rcond = base.calibration.rcond if steps >= 32 or base.calibration.basis == "kl" else 0.1
         cfg = base.model_copy(update={"wfs": base.wfs.model_copy(update={"modulation_steps": steps}),
                                       "calibration": base.calibration.model_copy(update={"rcond": rcond})})
         setups[steps] = (cfg, build_system(cfg))
