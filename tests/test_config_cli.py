@@ -120,10 +120,10 @@ def test_simulate_writes_telemetry_and_summary(tmp_path):
 
 
 def test_unstable_gain_exits_2_and_writes_nothing(tmp_path):
-    """g = 3, gain margin 0.48: the loop runs away (at g = 2.5 it is unstable too but the PyWFS's
-    saturation holds it in a limit cycle below the divergence threshold: tests/test_loop.py)."""
+    """g = 3.5, gain margin 0.41: the loop runs away (at 2.5-3 it is unstable too but the PyWFS's
+    saturation can hold it in a limit cycle below the divergence threshold: tests/test_loop.py)."""
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(_to_toml(tiny_dict(controller={"gain": 3.0}, loop={"seconds": 1.5, "divergence_frames": 100})))
+    cfg.write_text(_to_toml(tiny_dict(controller={"gain": 3.5}, loop={"seconds": 1.5, "divergence_frames": 100})))
     out = tmp_path / "run"
     proc = run_pwfc("simulate", str(cfg), "--out", str(out))
     assert proc.returncode == 2
