@@ -120,7 +120,8 @@ def test_outputs_of_a_campaign(two_runs):
                       "filt_median_ratio_hi", "filt_std_ratio", "full_median_ratio", "full_std_ratio",
                       "ref_median_ratio", "ref_std_ratio", "contrast_gain_3lod", "contrast_gain_3lod_lo",
                       "contrast_gain_3lod_hi", "log_gain_3_7lod", "log_gain_3_7lod_lo", "log_gain_3_7lod_hi",
-                      "gain", "mixing", "ho_gain", "cutoff_lod", "order", "integrator_ho_gain", "integrator_cutoff_lod"]
+                      "gain", "mixing", "ho_gain", "cutoff_lod", "order", "integrator_ho_gain", "integrator_cutoff_lod",
+                      "sweep_key", "sweep_value"]
     for stem in ("contrast_curves", "contrast_gains", "rms_histograms", "rms_timeseries", "psd"):
         assert (out / f"{stem}.png").stat().st_size > 0 and (out / f"{stem}.pdf").stat().st_size > 0
     for name in ("a", "b"):
