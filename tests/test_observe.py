@@ -231,7 +231,6 @@ def _annulus_stats(frames, obs, lo_lod=2.0, hi_lod=6.0):
     return frames.var(axis=0, ddof=1)[ring].mean(), frames.mean(axis=0)[ring].mean()
 
 
-@pytest.mark.slow  # 144 s of exact AO: minutes alone, half an hour on a busy 2-core machine
 def test_segmented_frames_have_the_statistics_of_the_exact_mode(tmp_path):
     """2 s frames (10 x 0.2 s coadds) of the tiny system at 2-6 lambda/D: simulated exactly
     (2000 AO frames each) and as 10 segments of 20 frames 0.2 s apart (200 AO frames and 10
@@ -248,8 +247,8 @@ def test_segmented_frames_have_the_statistics_of_the_exact_mode(tmp_path):
     (1.27x with the Zernike calibration): there the integrator removes the slowly boiling share,
     so more of the frame's speckle variance comes from the fast speckles (frozen flow and the
     turbulence beyond the DM) that 10 segments of 20 frames under-average. Issue 19 (frames with
-    the speckle statistics of their whole exposure) removes that bias. Behind --runslow: not yet
-    rerun on the wind-matched sky with the KL calibration and the exact screen shifts."""
+    the speckle statistics of their whole exposure) removes that bias. On the wind-matched sky it
+    passes with the KL calibration and the exact screen shifts too."""
     sky = "wind_matched_ar1"
     exact, obs = _integrator_frames(tmp_path / "exact", 72, sky, ao_seconds_per_frame=2.0, segments_per_frame=1)
     seg, _ = _integrator_frames(tmp_path / "seg", 72, sky, ao_seconds_per_frame=0.2, segments_per_frame=10,
