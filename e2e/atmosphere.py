@@ -617,27 +617,29 @@ class Atmosphere:
             setattr(new, key, List([array for array in getattr(self, key)]))
         return new
 
+    @staticmethod
+    def _refill(held: np.ndarray, wanted: np.ndarray, fetch, *slots) -> None:
+        """Slots 2i and 2i + 1 of each list in ``slots`` hold items ``held[i]`` and ``held[i] + 1``
+        of layer i (``fetch(i, j)``: one array per list); refill those of the layers that moved
+        on to ``wanted`` (a screen or tile index per layer)."""
+        if np.array_equal(wanted, held):
+            return
+        for i in np.flatnonzero(wanted != held):
+            for s in (0, 1):
+                for lst, array in zip(slots, fetch(i, int(wanted[i]) + s)):
+                    lst[2 * i + s] = array
+            held[i] = wanted[i]
+
     def frozen_opd_m(self, t_s: float) -> np.ndarray:
         """The frozen-flow OPD (m, r0 = 1 m) at ``t_s``: every screen in one kernel call, every
         tile in one sum of spectra and one inverse FFT (the weights and offsets of
         :meth:`FrozenLayer.active` and :meth:`FrozenLayer.active_tiles`, for all layers at once)."""
         g = self._geometry
         frozen_geometry(t_s, self._period, self._velocity, self._weights, self._shapes, FADE_FRACTION, *g)
-        j = g[-1]
-        if not np.array_equal(j, self._slot_of):  # a layer moved on to its next screen
-            for i in np.flatnonzero(j != self._slot_of):
-                layer = self.layers[i]
-                self._slots[2 * i], self._slots[2 * i + 1] = layer.screen(int(j[i])), layer.screen(int(j[i]) + 1)
-                self._slot_of[i] = j[i]
+        self._refill(self._slot_of, g[-1], lambda i, j: (self.layers[i].screen(j),), self._slots)
         h = self._tile_geometry
         frozen_geometry(t_s, self._tile_period, self._velocity, self._weights, self._tile_shapes, FADE_FRACTION, *h)
-        k = h[-1]
-        if not np.array_equal(k, self._tile_of):  # a layer moved on to its next tile
-            for i in np.flatnonzero(k != self._tile_of):
-                layer = self.layers[i]
-                for s in (0, 1):
-                    self._tiles_re[2 * i + s], self._tiles_im[2 * i + s] = layer.tile(int(k[i]) + s)
-                self._tile_of[i] = k[i]
+        self._refill(self._tile_of, h[-1], lambda i, j: self.layers[i].tile(j), self._tiles_re, self._tiles_im)
         total = np.zeros((self.n, self.n))
         add_layers(self._slots, *g[:-1], total)
         total += self._tile_transform(self._tiles_re, self._tiles_im, *h[:-1])[:self.n, :self.n]
