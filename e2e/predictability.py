@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .atmosphere import coherence_time_s, decorrelation_times, layer_specs, von_karman_psd
+from .atmosphere import SeeingSeries, coherence_time_s, decorrelation_times, layer_specs, von_karman_psd
 from .config.system import AtmosphereConfig
 
 GRID_STEP_PER_D = 0.25
@@ -35,7 +35,7 @@ def ring_errors(cfg: AtmosphereConfig, diameter_m: float, cutoff_per_m: float, l
     r0 = 1 m (500 nm) per unit area of the frequency grid; NaN beyond the controllable band
     (``cutoff_per_m``, cycles per m)."""
     specs = layer_specs(cfg)
-    r0 = float(np.min(np.asarray(cfg.r0_m, dtype=float)[..., -1])) if isinstance(cfg.r0_m, list) else cfg.r0_m
+    r0 = float(SeeingSeries(cfg.r0_m).values_m[0])  # the r0 whose tau0 the Atmosphere's evolution uses
     step = GRID_STEP_PER_D / diameter_m
     k1 = np.arange(-np.floor(cutoff_per_m / step), np.floor(cutoff_per_m / step) + 1) * step
     ky, kx = (a.ravel() for a in np.meshgrid(k1, k1, indexing="ij"))
