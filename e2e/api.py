@@ -110,10 +110,20 @@ class Run:
                              decimate=step, nperseg=nperseg)
 
 
-def check_seconds(seconds: float, label: str) -> None:
-    """A simulated time must be finite, in (0, 3600] s; ``label`` names it in the error."""
+def check_simulation(cfg: Config, seconds: float, predictor: bool, label: str) -> None:
+    """What ``pwfc simulate`` needs, checked before anything runs or is written: a simulated time
+    (``label`` names it) finite, in (0, 3600] s and longer than the loop's closing transient
+    (``loop.settle_s``, left out of every statistic), and for ``predictor`` a ``[predictor]``
+    after an integrator ``[controller]``."""
     if not (np.isfinite(seconds) and 0 < seconds <= 3600):
         raise ConfigError(f"{label} is invalid: it must be a finite number of seconds in (0, 3600].")
+    if seconds <= cfg.loop.settle_s:
+        raise ConfigError(f"{label} is invalid: it must be longer than loop.settle_s = {cfg.loop.settle_s:g} s, "
+                          "the closing transient every statistic leaves out.")
+    if predictor and cfg.predictor is None:
+        raise ConfigError("--predictor needs a [predictor] section in the config.")
+    if predictor and cfg.controller.kind != "integrator":
+        raise ConfigError("--predictor runs [controller] first: it must be the integrator.")
 
 
 def simulate(cfg: Config, seconds: float | None = None, predictor: bool = False,
@@ -140,8 +150,8 @@ def simulate(cfg: Config, seconds: float | None = None, predictor: bool = False,
     """
     from .simulation import simulate as _simulate
 
-    if seconds is not None:
-        check_seconds(seconds, f"seconds = {seconds}")
+    check_simulation(cfg, cfg.loop.seconds if seconds is None else seconds, predictor,
+                     f"seconds = {seconds}" if seconds is not None else f"loop.seconds = {cfg.loop.seconds}")
     result = _simulate(cfg, seconds, progress=progress, with_predictor=predictor)
     return Run(result.telemetry, result.summary, cfg.wfs.frame_rate_hz, cfg.dm.volts_to_opd_um)
 

@@ -273,16 +273,22 @@ def load_manifest(folder: CampaignFolder) -> dict:
 
 
 # -- the campaign --------------------------------------------------------------------------------
-def make_client(workers: int | None, scheduler: str | None, n_tasks: int):
-    """A Dask client: the given scheduler, or a LocalCluster of ``workers`` single-threaded
-    processes (default: one per core, at most one per task)."""
+def connect_scheduler(scheduler: str):
+    """A Dask client of an existing scheduler at ``scheduler``; a malformed or unreachable address
+    is one sentence (UserError)."""
+    from distributed import Client
+
+    try:
+        return Client(scheduler, timeout=30)
+    except (OSError, TimeoutError, ValueError, TypeError) as exc:
+        raise UserError(f"cannot reach the Dask scheduler {scheduler!r}: {exc}") from None
+
+
+def local_cluster(workers: int | None, n_tasks: int):
+    """A Dask client of a LocalCluster of ``workers`` single-threaded processes (default: one per
+    core, at most one per task), and the cluster."""
     from distributed import Client, LocalCluster
 
-    if scheduler:
-        try:
-            return Client(scheduler, timeout=30), None
-        except (OSError, TimeoutError) as exc:
-            raise UserError(f"cannot reach the Dask scheduler {scheduler!r}: {exc}") from None
     n = workers or max(1, min(os.cpu_count() or 1, n_tasks))
     env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
@@ -294,13 +300,22 @@ def run_campaign(campaign: Campaign, out: Path, workers: int | None = None, sche
                  resume: bool = False, bars: Callable | None = None, overwrite: bool = False,
                  labels: dict = CLI) -> dict:
     """Run every dataset not yet complete, then the campaign's products; returns the manifest.
-    ``out`` is checked before anything is written (``CampaignFolder``)."""
-    from distributed import as_completed
-
+    ``out`` is checked, and ``scheduler`` reached, before anything is written (``CampaignFolder``)."""
     out = Path(out)
     folder = CampaignFolder(out, campaign, resume=resume, overwrite=overwrite, labels=labels)
     folder.check()
-    folder.make()
+    remote = connect_scheduler(scheduler) if scheduler else None
+    try:
+        folder.make()
+        return _run_campaign(campaign, out, folder, workers, remote, bars)
+    finally:
+        if remote is not None:
+            remote.close()
+
+
+def _run_campaign(campaign: Campaign, out: Path, folder: CampaignFolder, workers: int | None, remote, bars) -> dict:
+    from distributed import as_completed
+
     with directory_lock(out), folder.writing(), _log_to(folder, out / "pwfc.log"):
         manifest = folder.data = load_manifest(folder)
         folder.save()
@@ -311,12 +326,12 @@ def run_campaign(campaign: Campaign, out: Path, workers: int | None = None, sche
         shutil.rmtree(out / ".work", ignore_errors=True)
         t0 = time.perf_counter()
         if todo:
-            client, cluster = make_client(workers, scheduler, len(todo))
+            client, cluster = (remote, None) if remote is not None else local_cluster(workers, len(todo))
             try:
                 _run_tasks(client, as_completed, todo, folder, bars)
             finally:
-                client.close()
                 if cluster is not None:
+                    client.close()
                     cluster.close()
         manifest["stages_s"]["datasets"] = time.perf_counter() - t0
         t1 = time.perf_counter()

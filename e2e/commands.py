@@ -70,11 +70,12 @@ def cmd_validate(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    from .api import check_seconds, simulate
+    from .api import check_simulation, simulate
 
     cfg = load_system(args)
     seconds = cfg.loop.seconds if args.seconds is None else args.seconds
-    check_seconds(seconds, f"--seconds {seconds}")
+    check_simulation(cfg, seconds, args.predictor,
+                     f"--seconds {seconds}" if args.seconds is not None else f"loop.seconds = {seconds}")
     folder = output_folder(args, "simulate")  # before the run, so a bad --out does not waste it
     n_frames = int(round(seconds * cfg.wfs.frame_rate_hz))
     with progress_bar(n_frames, "simulate") as bar:

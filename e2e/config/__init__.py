@@ -18,7 +18,7 @@ from .system import (POL_BUFFER_FRAMES, AtmosphereConfig, CalibrationConfig, Con
                      LoopConfig, TelescopeConfig, VibrationConfig, WFSConfig)
 
 __all__ = [
-    "burn_in_frames",
+    "burn_in_frames", "require_observable",
     "Config", "ConfigError", "load_config", "config_from_dict", "config_warnings", "eof_regressors", "AtmosphereConfig", "CalibrationConfig",
     "ControllerConfig", "DMConfig", "LoopConfig", "TelescopeConfig", "VibrationConfig", "WFSConfig",
     "POL_BUFFER_FRAMES", "ObservationConfig", "ScienceConfig", "TargetConfig", "CompanionConfig",
@@ -95,6 +95,15 @@ class Config(Section):
 HISTORY_MARGIN_FRAMES = 10
 """Frames run after a predictor's history (order + lag) has refilled in a burn-in: the loop's own
 transient ((1 - g)^10 = 6e-3 at g = 0.4)."""
+
+
+def require_observable(cfg: Config, where: str = "pwfc observe") -> None:
+    """Raise a ConfigError unless ``cfg`` can be observed (``pwfc observe``, every dataset of
+    ``pwfc run``): a ``[predictor]`` to swap in after an integrator ``[controller]``."""
+    if cfg.predictor is None:
+        raise ConfigError(f"{where} needs a [predictor] section (the controller swapped in).")
+    if cfg.controller.kind != "integrator":
+        raise ConfigError(f"{where} runs [controller] first: it must be the integrator (kind = \"integrator\").")
 
 
 def burn_in_frames(cfg: Config) -> int:

@@ -43,7 +43,7 @@ import numpy as np
 
 from pipelines.outputs import campaign_names
 
-from . import Config, config_from_dict
+from . import Config, config_from_dict, require_observable
 from .base import ConfigError, apply_overrides, read_toml
 
 DATASET_KEYS = {"name", "frames_per_controller", "seed", "replicas"}
@@ -136,7 +136,9 @@ def _dataset(base_dict: dict, base: Config, spec, index: int, source: str, seen:
     replicas = spec.get("replicas", 1)
     if isinstance(replicas, bool) or not isinstance(replicas, int) or not 1 <= replicas <= MAX_REPLICAS:
         raise ConfigError(f"{where}.replicas = {replicas!r} is invalid: it must be a whole number from 1 to {MAX_REPLICAS}.")
-    return Dataset(name, index, config_from_dict(merged, where), replicas)
+    cfg = config_from_dict(merged, where)
+    require_observable(cfg, f"{where}: pwfc run")
+    return Dataset(name, index, cfg, replicas)
 
 
 MAX_SWEEP_VALUES = 32
