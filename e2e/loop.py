@@ -90,6 +90,7 @@ class ClosedLoop:
         self._diverging = 0
         self.residual_v = np.zeros(m, np.float32)
         self.pol_v = np.zeros(m, np.float32)
+        self.pol_full_v = np.zeros(m, np.float32)
         self.command_v = np.zeros(m, np.float32)
         self.turbulence_v = np.zeros(m, np.float32)
         self.last = {}
@@ -153,6 +154,9 @@ class ClosedLoop:
         r, r_full, r_pol, *extra = self.reconstruction(slopes - self._s_ref)
         r_ref = r_pol if self._ref_is_pol else extra[0]
         pol = pol_commands(r_pol, self.history, self.pol_lag_frames)
+        # the POL at unit gain on every calibrated mode (CM_full): the turbulence as the WFS sees
+        # it, whatever the controller's modal gains (the frozen share is measured on it)
+        self.pol_full_v = pol_commands(r_full, self.history, self.pol_lag_frames)
         for listener in self.listeners:
             listener.observe(r, pol)
         command = self.controller.step(r, pol, self.history.ago(1))

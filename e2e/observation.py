@@ -39,9 +39,10 @@ import numpy as np
 from pipelines.contrast import starphot
 
 from . import __version__, dataset_files, sky
-from .config import Config, ConfigError, burn_in_frames
+from .config import Config, ConfigError, burn_in_frames, require_observable
 from .control.predictive import make_controller
 from .dataset_files import Half
+from .frozen_share import NOT_MEASURED, PolRecorder, measured_frozen_share
 from .io import atomic_write_json
 from .loop import ClosedLoop
 from .predictability import bound_summary
@@ -83,10 +84,7 @@ class Observation:
     """The state of one observed dataset while it runs."""
 
     def __init__(self, cfg: Config, out_dir: Path, progress: Callable[[int], None] | None = None):
-        if cfg.predictor is None:
-            raise ConfigError("pwfc observe needs a [predictor] section (the controller swapped in).")
-        if cfg.controller.kind != "integrator":
-            raise ConfigError("pwfc observe runs [controller] first: it must be the integrator (kind = \"integrator\").")
+        require_observable(cfg)
         self.cfg, self.out, self.progress = cfg, Path(out_dir), progress
         self.t_start = time.perf_counter()
         sc = cfg.science
@@ -114,6 +112,7 @@ class Observation:
         self.psf_samples: list[np.ndarray] = []
         self.training_frames_run = 0
         self.predictor_radius = None
+        self.frozen_flow = dict(NOT_MEASURED)  # until trained
 
     # -- helpers ------------------------------------------------------------------------------
     def _geometry(self, t_s) -> tuple[float, float, float]:
@@ -248,9 +247,14 @@ class Observation:
         the RTC collects during the integrator frames."""
         if self.predictor not in self.loop.listeners:
             self.loop.listeners.append(self.predictor)
+        recorder = PolRecorder(self.loop)  # the frozen share, measured back
+        self.loop.listeners.append(recorder)
         while not self.predictor.predictor_on:
             self.run_ao(self.n_ao, None)
             self.training_frames_run += self.n_ao
+        self.loop.listeners.remove(recorder)
+        self.frozen_flow = measured_frozen_share(recorder, recorder.buffer.count - self.settle_frames,  # settled
+                                                 self.system, self.cfg)
 
     def _swap(self) -> None:
         self.loop.set_controller(self.predictor, self.predictor_cm)
@@ -321,6 +325,7 @@ class Observation:
             "seed": self.cfg.seed,
             "evolution": self.cfg.atmosphere.evolution,
             "perfect_predictor_bound": bound_summary(self.cfg, KECK_DIAMETER_M),
+            **self.frozen_flow,  # e2e.frozen_share, on the training stretch's POL
             "wall_seconds": time.perf_counter() - self.t_start,
             "pwfc_version": __version__,
         }

@@ -13,6 +13,7 @@ from .atmosphere import Atmosphere
 from .config import Config, ConfigError, ControllerConfig
 from .control import LeakyIntegrator
 from .control.predictive import make_controller
+from .frozen_share import PolRecorder, measured_frozen_share
 from .loop import ClosedLoop
 from .predictability import bound_summary
 from .rng import rng_for
@@ -141,6 +142,8 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
         if swap and lp.controller is not swap[0] and swap[0].predictor_on:
             lp.set_controller(*swap)
 
+    recorder = PolRecorder(loop)  # the frozen share, measured back (e2e.frozen_share)
+    loop.listeners.append(recorder)
     t1 = time.perf_counter()
     with single_threaded_blas():
         loop.run(n_frames, telemetry, on_frame=maybe_swap if swap else None, progress=progress)
@@ -165,6 +168,7 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
         **integrator_stability(system.calibration, cfg.controller, cfg.loop.delay_frames),
         "pwfc_version": __version__,
     }
+    summary.update(measured_frozen_share(recorder, n_frames - settle, system, cfg))
     if summary["gain_margin"] is not None and summary["gain_margin"] < 1.0:
         log.warning("the integrator (gain %g) is unstable on its controlled modes: gain margin %.2f, spectral "
                     "radius %.3f", cfg.controller.gain, summary["gain_margin"], summary["controlled_loop_spectral_radius"])

@@ -3,28 +3,36 @@
 A layer of velocity v that translates puts, in the temporal power spectrum of every spatial
 Fourier mode k of the phase, a peak at the temporal frequency ``f = -k.v`` (numpy's sign
 convention: ``phi(x - v t)`` has Fourier coefficients ``exp(-2 pi i k.v t) Phi(k)``). Peaks that
-line up across many modes identify the layer; the frozen share is the power in those peaks over
-the total power of the modes (the controllable band: the Fourier modes of the actuator grid).
+line up across many modes identify the layer; the frozen share is the power in those peaks, as a
+fraction of each mode's power, averaged over the modes of the controllable band (the Fourier
+modes of the actuator grid).
 
 Here, on POL commands (frames x actuators, any unit of OPD):
 
-1. each frame becomes a map on the actuator grid (zero outside the actuators), and its 2-D FFT the
-   modes k (cycles per m; the grid pitch gives the scale); the mean over time is removed;
-2. each mode's two-sided temporal PSD (Welch, Hann, ``segment_frames`` per segment);
-3. each PSD bin's excess over its local background, the mean of the bins ``PEAK_HALF_WIDTH`` to
-   ``BACKGROUND_HALF_WIDTH`` away on either side (an unbiased estimate of a smooth spectrum, so
-   noise sums to zero on average);
+1. each frame becomes a map on the actuator grid (radially tapered, zero outside the actuators),
+   its 2-D FFT the modes k (cycles per m; the grid pitch gives the scale); the mean over time is
+   removed;
+2. each mode's two-sided temporal periodogram on Welch's segments (Hann, ``segment_frames`` each,
+   half overlapping);
+3. each bin's *excess* over the bin at the opposite frequency, ``P(f) - P(-f)``. A translation is
+   one-sided in f, while evolution in place (at any rate, slow or fast) and measurement noise are
+   even in f, so the mirror bin is an unbiased background wherever it holds no other layer's
+   peak; unlike a local background it holds no share of the 0-Hz power of slow evolution,
+   nor of the overlapping peaks of the other layers;
 4. a search over a grid of velocities: a candidate's score is the excess, as a fraction of the
    mode's power (each mode weighs alike), summed over the bins within ``PEAK_HALF_WIDTH`` of
-   ``-k.v`` in every mode whose ``|k.v|`` is resolved from 0 Hz
-   (at least ``MIN_OFFSET_BINS``: a slow layer's peak cannot be told from the 0-Hz power of
-   evolution in place, which Poyneer et al. cannot count either); the best candidate is a layer if its score stands
-   ``DETECTION_SIGMA`` robust standard deviations above the scores of all candidates, and its
-   bins are then cleared before the next search (at most ``max_layers``).
+   ``-k.v`` in every mode whose peak does not reach its mirror (``|k.v|`` resolved from 0 Hz);
+5. the best candidate is a layer if its score is above the highest score that any of
+   ``NULL_DRAWS`` sign-flipped copies of the excess reaches (each segment's excess multiplied by
+   +1 or -1, half of each: under no frozen flow the segments' excesses are even in sign, so the
+   copies sample the best score noise alone reaches, every velocity searched included; a layer's
+   peak cancels in them; the threshold is scaled up for the segments' overlap). Its power, counted over a peak widened with the layer's speed
+   (``APERTURE_SPREAD``), is then cleared before the next search (at most ``max_layers``).
 
 The share so measured is below the true frozen share by the power of the unresolved modes
-(the low spatial frequencies, where k.v is small): it is the quantity Poyneer et al. report, and
-the tests calibrate it on pure frozen flow measured the same way.
+(the low spatial frequencies, where k.v is small) and of the layers too weak to be found in the
+telemetry's length: it is the quantity Poyneer et al. report, and the tests calibrate it on known
+skies measured the same way.
 """
 from __future__ import annotations
 
@@ -36,35 +44,45 @@ from scipy import signal
 from .errors import PipelineInputError
 
 PEAK_HALF_WIDTH = 3
-"""Bins either side of -k.v counted in a peak: the Hann window's main lobe (2 bins) and the
+"""Bins either side of -k.v in a candidate's score: the Hann window's main lobe (2 bins) and the
 spread of a mode over its neighbours on the finite actuator grid."""
 
-BACKGROUND_HALF_WIDTH = 12
-"""Bins either side of a bin over which its background is averaged (outside the peak)."""
+APERTURE_SPREAD = 2.5
+"""A found layer's peak is counted, and cleared, over ``|v| x APERTURE_SPREAD / (grid width)`` Hz
+either side of -k.v (at least ``PEAK_HALF_WIDTH`` bins): a mode of the tapered grid mixes the
+spatial frequencies within the taper's main lobe (2 / width to its first zero, in each
+direction), weighted by the k^(-11/3) spectrum, and the layer moves each by its own k.v. Measured
+(tests/test_frozen_flow.py): at 1.5 the lobe's tails come back as false layers along the same
+wind, at 2.5 they do not."""
 
-MIN_OFFSET_BINS = 2 * PEAK_HALF_WIDTH
-"""A mode counts for a candidate only where its -k.v lies this many bins from 0 Hz: nearer, the
-peak sits on the shoulder of the 0-Hz power of slow evolution and cannot be told from it."""
+NULL_DRAWS = 19
+"""Sign-flipped copies of the excess whose best scores a layer must beat: a false layer in at most
+one search in 20 (p < 0.05)."""
 
-DETECTION_SIGMA = 5.0
-"""A layer's score must exceed the candidates' median by this many robust standard deviations."""
+OVERLAP_CORRELATION = 0.167
+"""Correlation of the periodograms of two Hann segments overlapping by half (Harris 1978, Proc.
+IEEE 66, 51, Table 1). Random signs cancel it, so the copies' scores scatter less than the
+excess's own by ``sqrt(1 + 2 rho (K - 1) / K)`` over K segments: the threshold is scaled up by
+it (1.15 at K = 15)."""
 
 
 @dataclass
 class FrozenFlow:
     """What the telemetry shows: the layers found (velocity, m/s, as (vx, vy) along the actuator
-    grid's columns and rows, and the share of the total power in their peaks) and their sum."""
+    grid's columns and rows, and the share of the power in their peaks) and their sum."""
 
     share: float
     layers: list[dict] = field(default_factory=list)
     resolution_hz: float = 0.0
     segment_frames: int = 0
+    null_score: float = 0.0
 
 
-def mode_spectra(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: int, pitch_m: float,
-                 frame_rate_hz: float, segment_frames: int):
-    """(f (bins,) Hz, kx, ky (modes,) cycles per m, PSD (bins, modes)) of the POL's spatial
-    Fourier modes, the k = 0 mode left out."""
+def mode_segments(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: int, pitch_m: float,
+                  segment_frames: int):
+    """(kx, ky (modes,) cycles per m, periodograms (segments, bins, modes)) of the POL's spatial
+    Fourier modes on Welch's segments (Hann, half overlapping), the k = 0 mode left out; the
+    periodograms' mean over segments is Welch's two-sided PSD up to a constant factor."""
     pol = np.asarray(pol, dtype=float)
     if pol.ndim != 2 or pol.shape[1] != len(actuator_ij):
         raise PipelineInputError(f"POL telemetry must be frames x {len(actuator_ij)} actuators, not {pol.shape}.")
@@ -74,15 +92,18 @@ def mode_spectra(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: int
         raise PipelineInputError(f"the POL telemetry has {pol.shape[0]} frames: at least {4 * segment_frames} "
                                  f"(4 segments of {segment_frames}) are needed to find frozen flow.")
     n = actuators_across
-    maps = np.zeros((pol.shape[0], n, n))
+    maps = np.zeros((pol.shape[0], n, n), dtype=np.float32)
     maps[:, actuator_ij[:, 0], actuator_ij[:, 1]] = (pol - pol.mean(axis=0)) * apodizer(actuator_ij)
-    modes = np.fft.fft2(maps, axes=(1, 2)).reshape(pol.shape[0], -1)
     k = np.fft.fftfreq(n, pitch_m)
     ky, kx = (a.ravel() for a in np.meshgrid(k, k, indexing="ij"))
     keep = (kx != 0) | (ky != 0)
-    f, psd = signal.welch(modes[:, keep], fs=frame_rate_hz, window="hann", nperseg=segment_frames,
-                          return_onesided=False, detrend=False, axis=0)
-    return f, kx[keep], ky[keep], psd
+    modes = np.fft.fft2(maps, axes=(1, 2)).reshape(pol.shape[0], -1)[:, keep]
+    hop = segment_frames // 2
+    starts = range(0, pol.shape[0] - segment_frames + 1, hop)
+    window = signal.get_window("hann", segment_frames).astype(np.float32)[:, None]
+    periodograms = np.stack([np.abs(np.fft.fft(modes[s:s + segment_frames] * window, axis=0)) ** 2
+                             for s in starts]).astype(np.float32)
+    return kx[keep], ky[keep], periodograms
 
 
 def apodizer(actuator_ij: np.ndarray) -> np.ndarray:
@@ -102,64 +123,95 @@ def _circular_sum(x: np.ndarray, half_width: int) -> np.ndarray:
     return c[2 * half_width + 1:] - c[:-2 * half_width - 1]
 
 
-def excess_power(psd: np.ndarray) -> np.ndarray:
-    """Each bin's power above the mean of its background bins (same shape as ``psd``)."""
-    inner, outer = _circular_sum(psd, PEAK_HALF_WIDTH), _circular_sum(psd, BACKGROUND_HALF_WIDTH)
-    background = (outer - inner) / (2 * (BACKGROUND_HALF_WIDTH - PEAK_HALF_WIDTH))
-    return psd - background
+def mirror_excess(psd: np.ndarray) -> np.ndarray:
+    """Each bin's power above the bin at the opposite frequency, ``P(f) - P(-f)`` (``psd``:
+    (..., bins, modes), two-sided in numpy's FFT order)."""
+    n_bins = psd.shape[-2]
+    return psd - np.take(psd, (-np.arange(n_bins)) % n_bins, axis=-2)
 
 
 def _scores(windowed: np.ndarray, f_step: float, kx: np.ndarray, ky: np.ndarray, vx: np.ndarray, vy: np.ndarray):
     """Score of each candidate velocity (vx[i], vy[i]): the windowed excess at -k.v summed over the
-    resolved modes."""
+    modes whose window does not reach its mirror image."""
     n_bins = windowed.shape[0]
     out = np.empty(len(vx))
     modes = np.arange(len(kx))
     for start in range(0, len(vx), 512):
         sl = slice(start, start + 512)
-        bins = -(np.outer(vx[sl], kx) + np.outer(vy[sl], ky)) / f_step  # fractional bin of -k.v
-        nearest = np.rint(bins).astype(int)
-        resolved = np.abs(nearest) >= MIN_OFFSET_BINS
+        nearest = np.rint(-(np.outer(vx[sl], kx) + np.outer(vy[sl], ky)) / f_step).astype(int)
+        resolved = np.abs(nearest) > PEAK_HALF_WIDTH
         out[sl] = np.sum(np.where(resolved, windowed[nearest % n_bins, modes], 0.0), axis=1)
     return out
 
 
+def _null_score(segments_excess: np.ndarray, mode_power: np.ndarray, f_step: float, kx, ky, vx, vy,
+                rng: np.random.Generator) -> float:
+    """The highest score that ``NULL_DRAWS`` copies of the excess, each segment's sign flipped at
+    random (half of them), reach over the candidates ``(vx, vy)``, scaled for the segments'
+    overlap (``OVERLAP_CORRELATION``)."""
+    n_seg = segments_excess.shape[0]
+    best = -np.inf
+    for _ in range(NULL_DRAWS):
+        signs = np.where(rng.permutation(n_seg) < n_seg // 2, 1.0, -1.0)
+        if n_seg % 2:
+            signs[rng.integers(n_seg)] = 0.0  # an odd count: one segment left out, the rest balanced
+        flipped = np.tensordot(signs, segments_excess, axes=1) / n_seg
+        best = max(best, float(np.max(_scores(_circular_sum(flipped, PEAK_HALF_WIDTH) / mode_power,
+                                              f_step, kx, ky, vx, vy))))
+    return best * np.sqrt(1 + 2 * OVERLAP_CORRELATION * (n_seg - 1) / n_seg)
+
+
 def find_frozen_flow(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: int, pitch_m: float,
-                     frame_rate_hz: float, segment_frames: int = 512, max_speed_mps: float = 80.0,
-                     speed_step_mps: float = 1.0, max_layers: int = 5) -> FrozenFlow:
-    """Frozen-flow layers and the frozen share of ``pol`` (frames x actuators; module docstring)."""
-    f, kx, ky, psd = mode_spectra(pol, np.asarray(actuator_ij), actuators_across, pitch_m, frame_rate_hz,
-                                  segment_frames)
+                     frame_rate_hz: float, segment_frames: int = 2048, max_speed_mps: float = 80.0,
+                     speed_step_mps: float = 1.0, max_layers: int = 7, seed: int = 0) -> FrozenFlow:
+    """Frozen-flow layers and the frozen share of ``pol`` (frames x actuators; module docstring).
+    ``seed`` draws the sign flips of the detection threshold."""
+    kx, ky, segments = mode_segments(pol, np.asarray(actuator_ij), actuators_across, pitch_m, segment_frames)
     f_step = frame_rate_hz / segment_frames
+    psd = segments.mean(axis=0)
     mode_power = psd.sum(axis=0)
-    total = float(mode_power.sum())
-    excess = excess_power(psd)
+    if not np.all(mode_power > 0):
+        raise PipelineInputError("the POL telemetry does not vary in time: no frozen flow can be found in it.")
+    segments_excess = mirror_excess(segments)
+    excess = segments_excess.mean(axis=0)
     grid = np.arange(-max_speed_mps, max_speed_mps + 0.5 * speed_step_mps, speed_step_mps)
     vx, vy = (a.ravel() for a in np.meshgrid(grid, grid))
-    n_bins, modes = psd.shape[0], np.arange(len(kx))
+    threshold = _null_score(segments_excess, mode_power, f_step, kx, ky, vx, vy, np.random.default_rng(seed))
+    n_bins, width_m = psd.shape[0], actuators_across * pitch_m
+    mirror = (-np.arange(n_bins)) % n_bins
     layers = []
     for _ in range(max_layers):
         windowed = _circular_sum(excess, PEAK_HALF_WIDTH) / mode_power  # each mode weighs alike
         scores = _scores(windowed, f_step, kx, ky, vx, vy)
         best = int(np.argmax(scores))
-        median = np.median(scores)
-        spread = 1.4826 * np.median(np.abs(scores - median))
-        if not total > 0 or scores[best] <= median + DETECTION_SIGMA * max(spread, 1e-300):
+        if not scores[best] > threshold:
             break
         fine = np.arange(-speed_step_mps, speed_step_mps * 1.01, speed_step_mps / 4)  # refine about it
         fx, fy = (a.ravel() + b for a, b in zip(np.meshgrid(fine, fine), (vx[best], vy[best])))
         fine_scores = _scores(windowed, f_step, kx, ky, fx, fy)
         v = np.array([fx[np.argmax(fine_scores)], fy[np.argmax(fine_scores)]])
-        centre = np.rint(-(kx * v[0] + ky * v[1]) / f_step).astype(int)
-        resolved = np.abs(centre) >= MIN_OFFSET_BINS
-        power = np.zeros(len(kx))
-        for offset in range(-PEAK_HALF_WIDTH, PEAK_HALF_WIDTH + 1):
-            rows = (centre + offset) % n_bins
-            power += np.where(resolved, excess[rows, modes], 0.0)
-            excess[rows[resolved], modes[resolved]] = 0.0  # counted once
+        power = _clear_peaks(excess, mirror, -(kx * v[0] + ky * v[1]) / f_step,
+                             max(PEAK_HALF_WIDTH, APERTURE_SPREAD * np.hypot(*v) / width_m / f_step))
         layers.append({"vx_mps": float(v[0]), "vy_mps": float(v[1]), "speed_mps": float(np.hypot(*v)),
                        "direction_deg": float(np.degrees(np.arctan2(v[1], v[0])) % 360),
                        "power_fraction": float(np.mean(power / mode_power)),
-                       "total_power_fraction": float(power.sum() / total)})
+                       "score": float(scores[best])})
     share = float(sum(layer["power_fraction"] for layer in layers))
-    return FrozenFlow(share, layers, f_step, segment_frames)
+    return FrozenFlow(share, layers, f_step, segment_frames, threshold)
+
+
+def _clear_peaks(excess: np.ndarray, mirror: np.ndarray, centre_bins: np.ndarray, half_width_bins: float):
+    """The excess (per mode) within ``half_width_bins`` of each mode's ``centre_bins``, on the
+    peak's side of 0 Hz, in the modes that a score counts (``|centre| > PEAK_HALF_WIDTH``); those
+    bins and their mirrors are then zeroed, so that the power is counted once."""
+    n_bins = excess.shape[0]
+    power = np.zeros(excess.shape[1])
+    for m in np.nonzero(np.abs(np.rint(centre_bins)) > PEAK_HALF_WIDTH)[0]:
+        c = centre_bins[m]
+        lo, hi = int(np.ceil(c - half_width_bins)), int(np.floor(c + half_width_bins))
+        lo, hi = (max(lo, 1), min(hi, n_bins // 2 - 1)) if c > 0 else (max(lo, -(n_bins // 2) + 1), min(hi, -1))
+        rows = np.arange(lo, hi + 1) % n_bins
+        power[m] = excess[rows, m].sum()
+        excess[rows, m] = 0.0
+        excess[mirror[rows], m] = 0.0
+    return power

@@ -1,10 +1,12 @@
 """Frozen flow found in telemetry (pipelines.frozen_flow) on POL-like series of a known sky: the
-simulated atmosphere sampled at the actuators (21 x 21, 0.56 m, 349-ish inside the circle)."""
+simulated atmosphere sampled at the actuators (21 x 21, 0.56 m, 349 inside the circle), 10 s at
+1 kHz, 2048-frame segments."""
 import numpy as np
 import pytest
 
 from e2e.atmosphere import Atmosphere
 from e2e.config import AtmosphereConfig
+from pipelines import frozen_flow
 from pipelines.errors import PipelineInputError
 from pipelines.frozen_flow import find_frozen_flow
 
@@ -23,33 +25,96 @@ def sampled_sky(cfg: AtmosphereConfig, seconds: float = 10.0, seed: int = 1) -> 
     return np.array([atm.opd_m((k + 0.5) / RATE)[inside] for k in range(int(seconds * RATE))])
 
 
+def found(cfg: AtmosphereConfig, **kw):
+    return find_frozen_flow(sampled_sky(cfg), actuators()[1], N, PITCH, RATE, **kw)
+
+
+ONE_LAYER = AtmosphereConfig(profile="single", wind_speed_mps=20.0, wind_direction_deg=30.0, frozen_fraction=1.0)
+
+
 @pytest.fixture(scope="module")
 def frozen_layer():
-    cfg = AtmosphereConfig(profile="single", wind_speed_mps=20.0, wind_direction_deg=30.0, frozen_fraction=1.0)
-    return find_frozen_flow(sampled_sky(cfg), actuators()[1], N, PITCH, RATE, segment_frames=2048)
+    return found(ONE_LAYER)
 
 
 def test_one_frozen_layer_is_found_with_its_wind(frozen_layer):
-    """20 m/s towards 30 deg: one layer, its velocity within 1 m/s and 3 deg (measured: 19.5 m/s,
-    29 deg; the velocity grid is 0.25 m/s, a PSD bin 0.49 Hz is 0.9 m/s at 0.56 cycles/m)."""
+    """20 m/s towards 30 deg: one layer, its velocity within 1 m/s and 3 deg (measured: 19.9 m/s,
+    30 deg; the velocity grid is 0.25 m/s, a PSD bin 0.49 Hz is 0.9 m/s at 0.56 cycles/m), and no
+    false layer along its wind."""
     assert len(frozen_layer.layers) == 1
     layer = frozen_layer.layers[0]
     assert layer["speed_mps"] == pytest.approx(20.0, abs=1.0)
     assert layer["direction_deg"] == pytest.approx(30.0, abs=3.0)
-    assert frozen_layer.share > 0.5  # measured 0.57: the unresolved low-k modes (|k.v| < 2 Hz) hold the rest
+    assert 0.7 < frozen_layer.share < 1.0  # measured 0.85: the unresolved low-k modes hold the rest
 
 
-def test_a_partly_frozen_layer_shows_a_smaller_share(frozen_layer):
-    cfg = AtmosphereConfig(profile="single", wind_speed_mps=20.0, wind_direction_deg=30.0, frozen_fraction=0.3)
-    found = find_frozen_flow(sampled_sky(cfg), actuators()[1], N, PITCH, RATE, segment_frames=2048)
-    assert len(found.layers) >= 1 and found.layers[0]["speed_mps"] == pytest.approx(20.0, abs=1.0)
-    assert 0.05 < found.share < 0.5 * frozen_layer.share  # measured 0.11 against 0.57
+def test_narrow_peak_counting_leaves_false_layers_along_the_wind(monkeypatch):
+    """The reason for APERTURE_SPREAD: counted and cleared over 1.5 / width, the tails of the
+    partly frozen layer's peaks are found again as a layer along the same wind (measured: a second
+    at 24 m/s, 34 deg, 0.02 of the power); at 2.5 they are not."""
+    sky = sampled_sky(ONE_LAYER.model_copy(update={"frozen_fraction": 0.3}))
+    assert len(find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers) == 1
+    monkeypatch.setattr(frozen_flow, "APERTURE_SPREAD", 1.5)
+    assert len(find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers) > 1
+
+
+def test_the_threshold_allows_for_the_overlap_of_segments(monkeypatch):
+    """The reason for OVERLAP_CORRELATION: with sign flips alone the copies' scores scatter less
+    than the excess's, and slow evolution in place with no frozen flow shows a false layer
+    (measured: 4.4 m/s, score 4.82 against 4.79; with the overlap allowed for, the threshold is
+    5.5)."""
+    sky = sampled_sky(AtmosphereConfig(frozen_fraction=0.0))
+    assert find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers == []
+    monkeypatch.setattr(frozen_flow, "OVERLAP_CORRELATION", 0.0)
+    assert len(find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers) == 1
+
+
+def test_a_partly_frozen_layer_shows_its_share(frozen_layer):
+    """Frozen share 0.3 under slow evolution in place: the layer's peak holds 0.3 of what it holds
+    on pure frozen flow, within 20 % (measured 0.31 against 0.85 x 0.3 = 0.26)."""
+    part = found(ONE_LAYER.model_copy(update={"frozen_fraction": 0.3}))
+    assert part.layers and part.layers[0]["speed_mps"] == pytest.approx(20.0, abs=1.0)
+    assert part.layers[0]["power_fraction"] == pytest.approx(0.3 * frozen_layer.share, rel=0.25)
 
 
 def test_no_frozen_flow_no_layer():
-    found = find_frozen_flow(sampled_sky(AtmosphereConfig(frozen_fraction=0.0, boiling_time_s=0.1)),
-                             actuators()[1], N, PITCH, RATE, segment_frames=2048)
-    assert found.layers == [] and found.share == 0.0
+    """Evolution in place, fast (0.1 s at the cutoff) or on the default time scale, is even in f:
+    no layer, share 0."""
+    for boiling_s in (0.1, 1.0):
+        result = found(AtmosphereConfig(frozen_fraction=0.0, boiling_time_s=boiling_s))
+        assert result.layers == [] and result.share == 0.0
+
+
+def test_local_background_cannot_see_frozen_flow_under_slow_evolution(monkeypatch):
+    """The reason for the mirror background: a local one (the mean of the bins 4-12 either side)
+    holds the 0-Hz power of the slow evolution in every mode whose peak lies within 12 bins of
+    0 Hz, and the default sky's layers no longer stand out (measured: share 0.03 against 0.17)."""
+    sky = sampled_sky(AtmosphereConfig(wind_speed_scale=2.0))
+    mirror = find_frozen_flow(sky, actuators()[1], N, PITCH, RATE)
+
+    def local_excess(psd):  # (segments, bins, modes) or (bins, modes)
+        if psd.ndim == 3:
+            return np.stack([local_excess(p) for p in psd])
+        inner = frozen_flow._circular_sum(psd, 3)
+        outer = frozen_flow._circular_sum(psd, 12)
+        return psd - (outer - inner) / 18
+
+    monkeypatch.setattr(frozen_flow, "mirror_excess", local_excess)
+    local = find_frozen_flow(sky, actuators()[1], N, PITCH, RATE)
+    assert local.share < 0.5 * mirror.share
+
+
+def test_the_default_sky_shows_its_strongest_layers():
+    """KAON 303, winds doubled, frozen share 0.3 over seven layers in golden-angle directions: the
+    ground layer (13.4 m/s, 0 deg) and the second (27.8 m/s, 137.5 deg) are found; the share found,
+    0.17-0.20 on three seeds, is below the 0.3 configured by the unresolved modes and the layers
+    too weak for 10 s of telemetry (0.3 x Cn2 = 0.03-0.01 each at 58 m/s)."""
+    result = found(AtmosphereConfig(wind_speed_scale=2.0))
+    winds = [(layer["speed_mps"], layer["direction_deg"]) for layer in result.layers]
+    for speed, direction in ((13.4, 0.0), (27.8, 137.5)):
+        assert any(abs(s - speed) < 1.5 and min(abs(d - direction), 360 - abs(d - direction)) < 4
+                   for s, d in winds), winds
+    assert 0.1 < result.share < 0.3
 
 
 def test_bad_telemetry_is_one_sentence():
@@ -62,3 +127,21 @@ def test_bad_telemetry_is_one_sentence():
     bad[3, 4] = np.nan
     with pytest.raises(PipelineInputError, match="non-finite"):
         find_frozen_flow(bad, ij, N, PITCH, RATE, segment_frames=512)
+    with pytest.raises(PipelineInputError, match="does not vary"):
+        find_frozen_flow(np.ones((5000, len(ij))), ij, N, PITCH, RATE, segment_frames=512)
+
+
+def test_the_summary_measures_what_the_pupil_illuminates():
+    """summary.json's frozen share: None under 4 segments of telemetry; on the sky it is the share
+    found (rounded), and actuators outside the pupil are left out."""
+    from e2e.frozen_share import SEGMENT_FRAMES, frozen_share_summary, illuminated_actuators
+
+    ij = actuators()[1]
+    assert frozen_share_summary(np.zeros((4 * SEGMENT_FRAMES - 1, len(ij))), ij, N, PITCH, RATE) == \
+        {"frozen_share_measured": None, "frozen_flow_layers": []}
+    summary = frozen_share_summary(sampled_sky(ONE_LAYER), ij, N, PITCH, RATE)
+    assert summary["frozen_share_measured"] == pytest.approx(found(ONE_LAYER).share, abs=1e-4)
+    assert summary["frozen_flow_layers"][0]["speed_mps"] == pytest.approx(20.0, abs=1.0)
+    influence = np.eye(4)[[0, 0, 1, 2, 3, 3]]  # 6 pixels, actuator 0 on pixels 0-1, ... 3 on 4-5
+    lit = illuminated_actuators(influence, np.array([1.0, 1.0, 1.0, 0.0, 1.0, 0.0]))
+    assert lit.tolist() == [True, True, False, True]  # half of actuator 3 is lit: kept
