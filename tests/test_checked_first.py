@@ -50,3 +50,35 @@ def test_a_malformed_scheduler_address(address, tmp_path, capsys):
     config, out = write(tmp_path, "c.toml", toml(SYSTEM, ("a",))), tmp_path / "out"
     err = refused(["run", str(config), "--out", str(out), "--scheduler", address], out, capsys)
     assert "Dask scheduler" in err and address in err
+
+
+# -- validate knows what simulate, observe and run know (issue 20, item 3) -------------------------
+def _set(section: str, **values):
+    def apply(data: dict) -> None:
+        data.setdefault(section, {}).update(values)
+    return apply
+
+
+LOAD_TIME = {  # before: each was accepted by `pwfc validate`, and failed later or never
+    "a per-layer list of the wrong length": (_set("atmosphere", wind_direction_deg=[0.0, 10.0]), "has 2 values"),
+    "a declination Keck cannot reach": (_set("target", dec_deg=-89.0), "elevation"),
+    "an exposure that overflows": (_set("science", itime_s=1e300), "science.itime_s"),
+    "coadds beyond any frame": (_set("science", coadds=10**15), "science.coadds"),
+    "frame counts of 10^18": (_set("observation", frames_per_controller=10**18), "frames_per_controller"),
+    "a date where the sky clock overflows": (_set("observation", date_obs="9999-12-31"), "date_obs"),
+    "a target name FITS cannot hold": (_set("target", name="\u00c9toile\u2605"), "printable ASCII"),
+    "an r0 that only fails inside NumPy": (_set("atmosphere", r0_m=1e-300), "atmosphere.r0_m"),
+    "an r0 series with one such value": (_set("atmosphere", r0_m=[[0.0, 0.2], [10.0, 1e-300]]), "atmosphere.r0_m"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(LOAD_TIME))
+def test_validate_refuses_what_would_fail_later(case, tmp_path, capsys):
+    mutate, phrase = LOAD_TIME[case]
+    data = copy.deepcopy(SYSTEM)
+    mutate(data)
+    config = write(tmp_path, "s.toml", toml(data))
+    assert main(["validate", str(config)]) == 2
+    assert phrase in one_error(capsys)
+    out = tmp_path / "out"
+    assert phrase in refused(["observe", str(config), "--out", str(out)], out, capsys)

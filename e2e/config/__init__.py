@@ -6,6 +6,8 @@ and validates everything at once; every problem becomes a one-sentence :class:`C
 from __future__ import annotations
 
 import math
+
+import numpy as np
 from pathlib import Path
 
 from pydantic import Field, model_validator
@@ -89,8 +91,30 @@ class Config(Section):
             self.science.check_segments(self.wfs.frame_rate_hz)
         except ValueError as exc:
             raise ValueError(f"science.{exc}") from None
+        self._check_target_up()
         return self
 
+    def _check_target_up(self) -> None:
+        """The target above the horizon from the first frame to the last (with field rotation)."""
+        from ..sky import elevation_azimuth_deg, hour_angle_h
+
+        obs = self.observation
+        if not obs.field_rotation:
+            return
+        span_s = (2 * obs.frames_per_controller + obs.drop_frames) * self.science.frame_period_s
+        hours = hour_angle_h(self.target.hour_angle_start_h, np.linspace(0.0, span_s, 50))
+        elevation, _ = elevation_azimuth_deg(self.target.dec_deg, hours)
+        if np.min(elevation) <= MIN_ELEVATION_DEG:
+            raise ValueError(
+                f"target.dec_deg = {self.target.dec_deg:g} with target.hour_angle_start_h = "
+                f"{self.target.hour_angle_start_h:g} puts the target at {np.min(elevation):.1f} deg elevation "
+                f"during the sequence, below Keck's {MIN_ELEVATION_DEG:g} deg: choose a declination and hour "
+                "angle the telescope can reach")
+
+
+MIN_ELEVATION_DEG = 18.0
+"""Lowest elevation of the sequence (deg): Keck's lower elevation limit, about 18 deg (choice,
+docs/SOURCES.md; the physical limit is the horizon)."""
 
 HISTORY_MARGIN_FRAMES = 10
 """Frames run after a predictor's history (order + lag) has refilled in a burn-in: the loop's own

@@ -14,14 +14,29 @@ from pydantic import Field, field_validator, model_validator
 from .base import Section
 
 
+MAX_FRAMES_PER_CONTROLLER = 10000
+"""Ceiling on NIRC2 frames per controller: a night's ADI sequence holds some 100-300 frames, and
+10000 frames of the largest subarray (1024 px, float32) are 40 GB (choice)."""
+
+DATE_OBS_YEARS = (1996, 2100)
+"""Years a DATE-OBS may take: Keck II's first light (1996) to 2100, within the sky clock's and
+FITS's range (choice)."""
+
+MAX_ITIME_S, MAX_COADDS = 3600.0, 10000
+"""Ceilings on one coadd's integration (s) and the coadds per frame: NIRC2 integrates for seconds
+to minutes; beyond an hour and 10000 coadds a frame's sky time overflows nothing but means nothing
+(choice)."""
+
+
 class ObservationConfig(Section):
     """``[observation]``: one ADI dataset, integrator half then predictor half."""
 
     frames_per_controller: int = Field(
-        20, ge=1, description="NIRC2 frames written per controller (choice: ~10 min of ADI each)."
+        20, ge=1, le=MAX_FRAMES_PER_CONTROLLER, description="NIRC2 frames written per controller (choice: "
+        "~10 min of ADI each)."
     )
     drop_frames: int = Field(
-        1, ge=0, description="Frames dropped after the controller swap, contaminated by the "
+        1, ge=0, le=MAX_FRAMES_PER_CONTROLLER, description="Frames dropped after the controller swap, contaminated by the "
         "transient (choice: one 27 s frame covers the swap).",
     )
     protocol: Literal["sequential", "paired"] = Field(
@@ -46,9 +61,12 @@ class ObservationConfig(Section):
     @classmethod
     def _iso_date(cls, value: str) -> str:
         try:
-            datetime.datetime.strptime(value, "%Y-%m-%d")
+            date = datetime.datetime.strptime(value, "%Y-%m-%d")
         except ValueError:
             raise ValueError(f"{value!r} is not a UT date YYYY-MM-DD") from None
+        if not DATE_OBS_YEARS[0] <= date.year <= DATE_OBS_YEARS[1]:
+            raise ValueError(f"{value!r} is outside the years {DATE_OBS_YEARS[0]}-{DATE_OBS_YEARS[1]} "
+                             "(Keck II's first light to a century on)")
         return value
 
 
@@ -119,8 +137,8 @@ class ScienceConfig(Section):
     pxscale_mas: float = Field(
         9.971, gt=0, description="NIRC2 narrow camera after 2015-04-13 (SOURCES.md, Service et al. 2016)."
     )
-    itime_s: float = Field(0.3, gt=0, description="Integration per coadd (s; paper).")
-    coadds: int = Field(90, ge=1, description="Coadds per frame (paper).")
+    itime_s: float = Field(0.3, gt=0, le=MAX_ITIME_S, description="Integration per coadd (s; paper).")
+    coadds: int = Field(90, ge=1, le=MAX_COADDS, description="Coadds per frame (paper).")
     ao_seconds_per_frame: float = Field(
         0.5, gt=0, description="Simulated AO segment per frame (s); itime_s x coadds is the exact "
         "mode (choice: 0.5 s, see docs/SCIENCE.md)."
@@ -258,7 +276,8 @@ class CompanionConfig(Section):
 class TargetConfig(Section):
     """``[target]``: the star, where it is in the sky, and its companions."""
 
-    name: str = Field("SIM-STAR", min_length=1, description="TARGNAME (choice).")
+    name: str = Field("SIM-STAR", min_length=1, max_length=68, description=(
+        "TARGNAME (choice): printable ASCII, as a FITS header value takes (at most 68 characters)."))
     mag_h: float = Field(
         5.0, ge=-2, le=20, description="H magnitude, for the pyramid WFS (paper: 5, the Strehl "
         "> 65 % regime)."
@@ -277,3 +296,11 @@ class TargetConfig(Section):
     companions: list[CompanionConfig] = Field(
         default_factory=list, description="Companions to inject in the optics (none by default)."
     )
+
+    @field_validator("name")
+    @classmethod
+    def _fits_text(cls, value: str) -> str:
+        bad = sorted({c for c in value if not " " <= c <= "~"})
+        if bad:
+            raise ValueError(f"{value!r} holds {''.join(bad)!r}: a FITS header (TARGNAME) takes printable ASCII only")
+        return value

@@ -29,8 +29,8 @@ class TelescopeConfig(Section):
         "RMS of random static segment pistons (nm OPD); 0 = phased primary"))
 
 
-def _check_series(value, name: str, low: float):
-    """A positive scalar, or a list of [time_s, value] pairs with increasing times."""
+def _check_series(value, name: str, low: float, high: float = float("inf")):
+    """A scalar in (low, high], or a list of [time_s, value] pairs with increasing times."""
     if isinstance(value, list):
         if len(value) == 0:
             raise ValueError(f"a {name} time series needs at least one [time_s, {name}] pair")
@@ -41,12 +41,20 @@ def _check_series(value, name: str, low: float):
             t, v = pair
             if t < last:
                 raise ValueError(f"the times of a {name} time series must increase")
-            if v <= low:
-                raise ValueError(f"every {name} of the series must be > {low}")
+            if not low < v <= high:
+                raise ValueError(f"every {name} of the series must be in ({low:g}, {high:g}]")
             last = t
-    elif value <= low:
-        raise ValueError(f"must be > {low}")
+    elif not low < value <= high:
+        raise ValueError(f"must be in ({low:g}, {high:g}]")
     return value
+
+
+PROFILE_LAYERS = {"kaon303": 7, "single": 1}
+"""Layers of each turbulence profile (e2e.atmosphere: KAON 303's seven, or one)."""
+
+R0_RANGE_M = (0.01, 10.0)
+"""Physical range of r0 at 500 nm (m): 0.01 m is 10 arcsec of seeing, worse than any night an AO
+system closes on; above 10 m the turbulence is below 0.01 arcsec (choice, docs/SOURCES.md)."""
 
 
 class AtmosphereConfig(Section):
@@ -97,7 +105,7 @@ class AtmosphereConfig(Section):
     @field_validator("r0_m")
     @classmethod
     def _r0(cls, v):
-        return _check_series(v, "r0_m", 0.0)
+        return _check_series(v, "r0_m", R0_RANGE_M[0], R0_RANGE_M[1])
 
     @field_validator("wind_direction_deg")
     @classmethod
@@ -108,6 +116,14 @@ class AtmosphereConfig(Section):
         if not all(np.isfinite(values)):
             raise ValueError("every direction must be a finite number")
         return v
+
+    @model_validator(mode="after")
+    def _one_direction_per_layer(self):
+        dirs, layers = self.wind_direction_deg, PROFILE_LAYERS[self.profile]
+        if isinstance(dirs, list) and len(dirs) not in (1, layers):
+            raise ValueError(f"atmosphere.wind_direction_deg has {len(dirs)} values but the '{self.profile}' "
+                             f"profile has {layers} layer{'s' if layers > 1 else ''}: give one value or one per layer")
+        return self
 
 
 class VibrationConfig(Section):
