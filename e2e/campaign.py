@@ -196,6 +196,8 @@ def summary_row(name: str, cfg, report: dict) -> dict:
     for key in ("contrast_gain_3lod", "log_gain_3_7lod"):
         for tail in ("", "_lo", "_hi", "_lo95", "_hi95"):
             row[key + tail] = report.get(key + tail)
+    for key in ("frames_int", "frames_pred", "rotation_int_deg", "rotation_pred_deg"):  # the halves compared
+        row[key] = report.get(key)
     row.update(gain=p.gain, mixing=p.mixing, ho_gain=p.ho_gain, cutoff_lod=p.cutoff_lod, order=p.order,
                integrator_ho_gain=cfg.controller.ho_gain, integrator_cutoff_lod=cfg.controller.cutoff_lod)
     return row

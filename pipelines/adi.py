@@ -4,8 +4,9 @@
   256 x 256 frame and ~10 s per 1024 x 1024 frame, so cropping first is what makes ADI fast);
 * :func:`median_adi` is ``vip_hci.psfsub.median_sub``: subtract the median frame, derotate,
   median-combine;
-* :func:`match_rotation` trims an integrator and a predictor sequence to the same total
-  parallactic rotation, as the paper did before comparing them.
+* :func:`match_rotation` trims an integrator and a predictor sequence to the same number of
+  frames and the same total parallactic rotation, as the paper did (for the rotation) before
+  comparing them.
 
 Angles are in degrees with VIP's sign convention (FORMATS.md): a companion at position angle
 theta (counter-clockwise from +x) sits in frame i at ``theta - angles[i]``.
@@ -144,21 +145,42 @@ def closest_rotation_count(angles: np.ndarray, rotation_deg: float, keep: str = 
     return slice(0, k) if keep == "first" else slice(a.size - k, a.size)
 
 
-def match_rotation(angles_int: np.ndarray, angles_pred: np.ndarray) -> tuple[slice, slice]:
-    """Slices giving the integrator and predictor sequences the same total rotation.
+ROTATION_TOLERANCE = 0.05
+"""Two halves are matched when their rotations differ by at most this fraction of the smaller:
+5 % of the arc a companion sweeps, i.e. 0.05 FWHM where the rotation spans one FWHM (choice)."""
 
-    The sequence that rotates more is trimmed to the number of frames whose rotation is closest to
-    that of the other (:func:`closest_rotation_count`). In a dataset the
-    integrator half comes first and the predictor half follows it, so the frames kept are those
-    nearest the controller switch: the *last* integrator frames and the *first* predictor frames
-    (the paper compares the predictor with the integrator data taken just before it).
+
+def _window_rotations(angles: np.ndarray, n: int) -> np.ndarray:
+    """Total rotation of every run of ``n`` consecutive frames (start 0, 1, ...)."""
+    a = np.rad2deg(np.unwrap(np.deg2rad(np.asarray(angles, dtype=float))))
+    windows = np.lib.stride_tricks.sliding_window_view(a, n)
+    return windows.max(axis=1) - windows.min(axis=1)
+
+
+def match_rotation(angles_int: np.ndarray, angles_pred: np.ndarray) -> tuple[slice, slice]:
+    """Slices giving the integrator and predictor sequences the same number of frames and the same
+    total rotation (within ``ROTATION_TOLERANCE``): a median of n frames against a median of n,
+    over the same arc (issue 19: 7 against 10 frames biased ln G by -0.14).
+
+    The common count is the largest n for which some run of n consecutive integrator frames and
+    some run of n predictor frames rotate alike; among those runs, the pair whose rotations differ
+    least, then the nearest the controller switch (the integrator half comes first: its *last*
+    frames, the predictor's *first*, as the paper compares the predictor with the integrator data
+    taken just before it). A pair that no two runs of 2 frames or more match is refused.
     """
-    rot_int, rot_pred = total_rotation(angles_int), total_rotation(angles_pred)
-    target = min(rot_int, rot_pred)
-    s_int = closest_rotation_count(angles_int, target, keep="last")
-    s_pred = closest_rotation_count(angles_pred, target, keep="first")
-    for name, s in (("integrator", s_int), ("predictor", s_pred)):
-        if s.stop - s.start < 2:
-            raise PipelineInputError(f"After matching the parallactic rotation ({target:.3g} deg) "
-                                     f"the {name} sequence keeps fewer than 2 frames.")
-    return s_int, s_pred
+    a_int, a_pred = np.asarray(angles_int, dtype=float), np.asarray(angles_pred, dtype=float)
+    for n in range(min(a_int.size, a_pred.size), 1, -1):
+        r_int, r_pred = _window_rotations(a_int, n), _window_rotations(a_pred, n)
+        diff = np.abs(r_int[:, None] - r_pred[None, :])
+        allowed = ROTATION_TOLERANCE * np.minimum(r_int[:, None], r_pred[None, :]) + 1e-9
+        if not np.any(diff <= allowed):
+            continue
+        distance = (r_int.size - 1 - np.arange(r_int.size))[:, None] + np.arange(r_pred.size)[None, :]
+        order = np.lexsort((distance.ravel(), np.round(diff, 6).ravel()))  # least mismatch (1e-6 deg), then nearest the switch
+        best = next(k for k in order if diff.ravel()[k] <= allowed.ravel()[k])
+        i, j = divmod(int(best), r_pred.size)
+        return slice(i, i + n), slice(j, j + n)
+    raise PipelineInputError(
+        f"The integrator ({a_int.size} frames, {total_rotation(a_int):.3g} deg) and predictor "
+        f"({a_pred.size} frames, {total_rotation(a_pred):.3g} deg) sequences cannot be matched: no two "
+        f"runs of the same number of frames (at least 2) rotate within {ROTATION_TOLERANCE:.0%} of each other.")

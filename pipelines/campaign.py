@@ -25,10 +25,12 @@ SUMMARY_COLUMNS = ("dataset", "protocol", "replicas",
                    "full_median_ratio", "full_std_ratio", "ref_median_ratio", "ref_std_ratio",
                    "contrast_gain_3lod", "contrast_gain_3lod_lo", "contrast_gain_3lod_hi",
                    "log_gain_3_7lod", "log_gain_3_7lod_lo", "log_gain_3_7lod_hi",
+                   "frames_int", "frames_pred", "rotation_int_deg", "rotation_pred_deg",
                    "gain", "mixing", "ho_gain", "cutoff_lod", "order", "integrator_ho_gain", "integrator_cutoff_lod",
                    "sweep_key", "sweep_value")
 CONTRAST_COLUMNS = ("sep_lod", "sep_arcsec", "noise_integrator", "noise_predictor", "contrast_integrator",
-                    "contrast_predictor", "gain", "gain_lo", "gain_hi", "gain_raw", "flag_rotation", "flag_throughput")
+                    "contrast_predictor", "gain", "gain_lo", "gain_hi", "gain_raw", "flag_rotation", "flag_throughput",
+                    "frames_int", "frames_pred", "rotation_int_deg", "rotation_pred_deg")
 #: ratios of a replicated dataset reported as the geometric mean of the replicas, without interval
 _MEAN_RATIOS = ("filt_std_ratio", "full_median_ratio", "full_std_ratio", "ref_median_ratio", "ref_std_ratio")
 #: columns of a row with an interval: (column, how its value is stored: ratio or natural log)
@@ -71,6 +73,8 @@ def combine_contrast(tables: list[dict]) -> dict[str, np.ndarray]:
             out[c] = np.exp(np.mean([np.log(t[c][:n]) for t in tables], axis=0))
         for c in ("flag_rotation", "flag_throughput"):
             out[c] = np.max([t[c][:n] for t in tables], axis=0)
+        for c in ("frames_int", "frames_pred", "rotation_int_deg", "rotation_pred_deg"):  # replica 0's
+            out[c] = tables[0][c][:n] if c in tables[0] else np.full(n, np.nan)
         gain, lo, hi = (np.full(n, np.nan) for _ in range(3))
         for k in range(n):
             ests = [_estimate({"g": t["gain"][k], "g_lo": t["gain_lo"][k], "g_hi": t["gain_hi"][k]}, "g", "ratio")

@@ -258,7 +258,17 @@ def pair_columns(pair: PairResult) -> dict[str, np.ndarray]:
                 throughput_integrator=ci.throughput[:n], throughput_predictor=cp.throughput[:n],
                 contrast_gaussian_integrator=ci.contrast_gaussian[:n],
                 contrast_gaussian_predictor=cp.contrast_gaussian[:n])
+    cols.update({k: np.full(n, v) for k, v in halves_used(pair).items()})
     return cols
+
+
+def halves_used(pair: PairResult) -> dict:
+    """Frames and total rotation (deg) of each half that the curves use (after
+    :func:`pipelines.adi.match_rotation`): ``frames_int``, ``frames_pred``,
+    ``rotation_int_deg``, ``rotation_pred_deg``."""
+    s_int, s_pred = pair.frames_integrator, pair.frames_predictor
+    return {"frames_int": s_int.stop - s_int.start, "frames_pred": s_pred.stop - s_pred.start,
+            "rotation_int_deg": float(pair.rotation_deg[0]), "rotation_pred_deg": float(pair.rotation_deg[1])}
 
 
 def gain_summary(pair: PairResult) -> dict:
@@ -274,6 +284,7 @@ def gain_summary(pair: PairResult) -> dict:
         out[f"{key}_lo"], out[f"{key}_hi"] = d[f"{fmt}_lo68"], d[f"{fmt}_hi68"]
         out[f"{key}_lo95"], out[f"{key}_hi95"] = d[f"{fmt}_lo95"], d[f"{fmt}_hi95"]
         out[f"{key}_sd_log"] = est.sd
+    out.update(halves_used(pair))
     lod = pair.integrator.sep_lod
     if lod is not None and pair.gain_raw is not None:
         inner = lod[:len(pair.gain)] <= RAW_GAIN_INSIDE_LOD

@@ -120,15 +120,18 @@ def test_outputs_of_a_campaign(two_runs):
                       "filt_median_ratio_hi", "filt_std_ratio", "full_median_ratio", "full_std_ratio",
                       "ref_median_ratio", "ref_std_ratio", "contrast_gain_3lod", "contrast_gain_3lod_lo",
                       "contrast_gain_3lod_hi", "log_gain_3_7lod", "log_gain_3_7lod_lo", "log_gain_3_7lod_hi",
+                      "frames_int", "frames_pred", "rotation_int_deg", "rotation_pred_deg",
                       "gain", "mixing", "ho_gain", "cutoff_lod", "order", "integrator_ho_gain", "integrator_cutoff_lod",
                       "sweep_key", "sweep_value"]
+    row = dict(zip(header, (out / "summary.csv").read_text().splitlines()[1].split(",")))
+    assert row["frames_int"] == row["frames_pred"] and float(row["rotation_int_deg"]) > 0  # like with like
     for stem in ("contrast_curves", "contrast_gains", "rms_histograms", "rms_timeseries", "psd"):
         assert (out / f"{stem}.png").stat().st_size > 0 and (out / f"{stem}.pdf").stat().st_size > 0
     for name in ("a", "b"):
         d = out / name
         assert (d / "contrast.csv").read_text().splitlines()[0] == \
             "sep_lod,sep_arcsec,noise_integrator,noise_predictor,contrast_integrator,contrast_predictor,gain,gain_lo,gain_hi," \
-            "gain_raw,flag_rotation,flag_throughput"
+            "gain_raw,flag_rotation,flag_throughput,frames_int,frames_pred,rotation_int_deg,rotation_pred_deg"
         for f in ("integrator/telemetry.fits", "predictor/telemetry.fits", "integrator/cube.fits",
                   "predictor/angles.fits", "psf.fits"):
             assert (d / f).exists(), f

@@ -31,18 +31,38 @@ def test_total_rotation_unwraps_through_180():
     assert adi.total_rotation(np.array([170.0, 175.0, -175.0, -170.0])) == pytest.approx(20.0)
 
 
-def test_match_rotation_trims_the_sequence_that_rotates_more():
+def test_match_rotation_keeps_as_many_frames_in_both_halves_over_the_same_arc():
     ang_int = np.linspace(0.0, 40.0, 20)           # 40 deg
     ang_pred = np.linspace(40.0, 100.0, 30)        # 60 deg, step 60/29 deg
     s_int, s_pred = adi.match_rotation(ang_int, ang_pred)
     assert (s_int.start, s_int.stop) == (0, 20)    # untouched
-    assert s_pred.start == 0                       # predictor keeps its first frames
-    step = 60.0 / 29.0
-    assert abs(adi.total_rotation(ang_pred[s_pred]) - 40.0) <= step / 2
+    assert s_pred == slice(0, 20)                  # as many frames, the first ones (nearest the switch)
+    assert adi.total_rotation(ang_pred[s_pred]) == pytest.approx(40.0, rel=adi.ROTATION_TOLERANCE)
     # integrator rotating more: it keeps its *last* frames (those just before the switch)
     s_int, s_pred = adi.match_rotation(ang_pred - 100.0, ang_int + 50.0)
-    assert s_int.stop == 30 and s_pred == slice(0, 20)
-    assert abs(adi.total_rotation((ang_pred - 100.0)[s_int]) - 40.0) <= step / 2
+    assert s_int == slice(10, 30) and s_pred == slice(0, 20)
+
+
+def test_match_rotation_never_compares_unequal_frame_counts():
+    """Issue 19: the old trim kept 7 integrator frames against 10 predictor frames of the same
+    rotation. A transit between the halves: the runs nearest it rotate fastest, so both are
+    trimmed to runs of equal length and rotation (within 5 %)."""
+    from e2e.sky import parallactic_angle_deg
+
+    q = parallactic_angle_deg(22.0, np.linspace(-0.5, 0.3, 17))  # transit inside the predictor half
+    ang_int, ang_pred = q[:7], q[7:]
+    s_int, s_pred = adi.match_rotation(ang_int, ang_pred)
+    n = s_int.stop - s_int.start
+    assert n == s_pred.stop - s_pred.start >= 2
+    r_int, r_pred = adi.total_rotation(ang_int[s_int]), adi.total_rotation(ang_pred[s_pred])
+    assert abs(r_int - r_pred) <= adi.ROTATION_TOLERANCE * min(r_int, r_pred)
+
+
+def test_a_pair_that_cannot_be_matched_is_refused():
+    """Every run of the predictor half rotates 1.5 times as fast as the integrator's: no two runs
+    of the same length rotate alike."""
+    with pytest.raises(PipelineInputError, match="cannot be matched"):
+        adi.match_rotation(np.linspace(0.0, 20.0, 7), np.linspace(20.0, 50.0, 7))
 
 
 def test_median_adi_puts_a_companion_back_at_its_position_angle():

@@ -110,6 +110,27 @@ class Config(Section):
                 f"{self.target.hour_angle_start_h:g} puts the target at {np.min(elevation):.1f} deg elevation "
                 f"during the sequence, below Keck's {MIN_ELEVATION_DEG:g} deg: choose a declination and hour "
                 "angle the telescope can reach")
+        if obs.protocol == "sequential":
+            self._check_halves_match()
+
+    def _check_halves_match(self) -> None:
+        """A sequential dataset's halves must be comparable: runs of as many frames rotating alike
+        (pipelines.adi.match_rotation), from the planned parallactic angles of the frames."""
+        from pipelines.adi import match_rotation
+        from pipelines.errors import PipelineInputError
+
+        from ..sky import pointing
+
+        obs, sc, t = self.observation, self.science, self.target
+        n, drop = obs.frames_per_controller, obs.drop_frames
+        angles = np.degrees(np.unwrap(np.radians(
+            [pointing(t.dec_deg, t.hour_angle_start_h, i * sc.frame_period_s + sc.exposure_span_s / 2)[0]
+             for i in range(2 * n + drop)])))
+        try:
+            match_rotation(angles[:n], angles[n + drop:])
+        except PipelineInputError as exc:
+            raise ValueError(f"target.hour_angle_start_h = {t.hour_angle_start_h:g}: {exc} Plan the swap at "
+                             "transit, or use observation.protocol = \"paired\"") from None
 
 
 MIN_ELEVATION_DEG = 18.0
