@@ -43,7 +43,8 @@ class ObservationConfig(Section):
         "sequential", description="sequential: as on sky, the integrator's frames, the swap, the "
         "predictor's frames (different turbulence, quasi-statics, rotation and noise); paired: the "
         "predictor is trained first, then both controllers run on the same stretch of sky (the "
-        "same turbulence, quasi-statics, parallactic angles and detector random numbers), an A/B "
+        "same turbulence, quasi-statics and parallactic angles; the photon and read noise draws fall out "
+        "of step once the halves' rates differ, so they are independent), an A/B "
         "comparison no telescope can make (choice of the user; README).")
     field_rotation: bool = Field(True, description="The sky rotates (pupil tracking on sky); false: an "
                                  "internal source (daytime tests), constant angles, so the pipelines use "
