@@ -10,8 +10,10 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
+import numbers
 import os
 import uuid
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Mapping, Sequence
@@ -126,18 +128,32 @@ def _existing(path: str | os.PathLike, what: str) -> Path:
     return path
 
 
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """astropy's warnings about a damaged file stay inside: the error says it in one sentence."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        yield
+
+
+#: what astropy and numpy raise on a damaged FITS file (truncated data or header, bad cards)
+FITS_DAMAGE = (OSError, KeyError, IndexError, ValueError, TypeError, EOFError)
+
+
 def _read_hdu(path: str | os.PathLike, what: str, hdu: int | str = 0
               ) -> tuple[np.ndarray, fits.Header]:
     path = _existing(path, what)
     try:
-        with fits.open(path, memmap=False) as hdul:
-            data, header = hdul[hdu].data, hdul[hdu].header.copy()
-    except (OSError, KeyError, IndexError) as exc:
+        with _quiet(), fits.open(path, memmap=False) as hdul:
+            header = hdul[hdu].header.copy()
+            data = hdul[hdu].data
+            data = None if data is None else np.array(data)  # read now: truncated data fail here
+    except FITS_DAMAGE as exc:
         raise PipelineInputError(f"The {what} file {path} is not a readable FITS file "
                                  f"with HDU {hdu!r} ({exc}).") from None
-    if data is None:
+    if data is None or data.size == 0:
         raise PipelineInputError(f"The {what} file {path} has no data in HDU {hdu!r}.")
-    return np.asarray(data), header
+    return data, header
 
 
 def _require_finite(array: np.ndarray, what: str, path: object) -> None:
@@ -191,6 +207,11 @@ def check_psf(psf: np.ndarray, name: str = "PSF") -> None:
     _require_finite(psf, "PSF", name)
     if not np.max(psf) > 0:
         raise PipelineInputError(f"The PSF {name} has no positive pixel.")
+    peak = tuple(int(i) for i in np.unravel_index(int(np.argmax(psf)), psf.shape))
+    centre = (psf.shape[0] // 2, psf.shape[1] // 2)
+    if max(abs(peak[0] - centre[0]), abs(peak[1] - centre[1])) > 1:
+        raise PipelineInputError(f"The PSF {name} peaks at pixel (y, x) = {peak}, not on its centre {centre} "
+                                 "(within 1 px): VIP injects and normalises it as centred.")
 
 
 def read_transmission(path: str | os.PathLike) -> np.ndarray:
@@ -208,13 +229,32 @@ def read_transmission(path: str | os.PathLike) -> np.ndarray:
     return data
 
 
+#: the numbers of a ``summary.json`` the pipelines read, each positive and finite when present
+SUMMARY_NUMBERS = ("pxscale_arcsec", "starphot", "fwhm_px", "lambda_over_d_px", "wavelength_m", "diameter_m")
+
+
 def read_summary(path: str | os.PathLike) -> dict:
-    """Read a ``summary.json`` (see FORMATS.md) into a dict."""
+    """Read a ``summary.json`` (see FORMATS.md) into a dict: a JSON object whose
+    :data:`SUMMARY_NUMBERS`, where present, are positive finite numbers and whose ``n_frames``,
+    where present, maps the halves to counts."""
     path = _existing(path, "summary")
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise PipelineInputError(f"The summary {path} is not valid JSON ({exc}).") from None
+    if not isinstance(data, dict):
+        raise PipelineInputError(f"The summary {path} must hold a JSON object, not a {type(data).__name__}.")
+    for key in SUMMARY_NUMBERS:
+        value = data.get(key)
+        if value is not None and not (isinstance(value, numbers.Real) and not isinstance(value, bool)
+                                      and np.isfinite(value) and value > 0):
+            raise PipelineInputError(f"The summary {path} has {key} = {value!r}: it must be a positive number.")
+    frames = data.get("n_frames")
+    if frames is not None and not (isinstance(frames, dict) and all(
+            isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in frames.values())):
+        raise PipelineInputError(f"The summary {path} has n_frames = {frames!r}: it must map each half to a "
+                                 "positive count.")
+    return data
 
 
 # --------------------------------------------------------------------------------------------
@@ -246,7 +286,7 @@ def read_telemetry(path: str | os.PathLike) -> Telemetry:
     """Read and validate a ``telemetry.fits`` file (FORMATS.md)."""
     path = _existing(path, "telemetry")
     try:
-        with fits.open(path, memmap=False) as hdul:
+        with _quiet(), fits.open(path, memmap=False) as hdul:
             header = dict(hdul[0].header)
             if "STREAMS" not in hdul:
                 raise PipelineInputError(f"The telemetry {path} has no STREAMS table HDU.")
@@ -257,7 +297,9 @@ def read_telemetry(path: str | os.PathLike) -> Telemetry:
                 if name in hdul and hdul[name].data is not None:
                     vectors[name] = _native_float(np.asarray(hdul[name].data))
                     decimate[name] = int(hdul[name].header.get("DECIMATE", 1))
-    except OSError as exc:
+    except PipelineInputError:
+        raise
+    except FITS_DAMAGE as exc:
         raise PipelineInputError(f"The telemetry {path} is not a readable FITS file ({exc})."
                                  ) from None
     missing = [c for c in REQUIRED_STREAMS if c not in streams]
@@ -269,6 +311,9 @@ def read_telemetry(path: str | os.PathLike) -> Telemetry:
         _require_finite(np.asarray(streams[name], dtype=float), f"telemetry column {name}", path)
     streams = {k: (v.astype(bool) if v.dtype.kind == "b" else v.astype(np.float64))
                for k, v in streams.items()}
+    rate = header["FRAMERAT"]
+    if not (isinstance(rate, numbers.Real) and np.isfinite(rate) and rate > 0):
+        raise PipelineInputError(f"The telemetry {path} has FRAMERAT = {rate!r}: it must be a positive rate (Hz).")
     return Telemetry(frame_rate_hz=float(header["FRAMERAT"]),
                      v2opd_um_per_volt=float(header.get("V2OPD", 0.6)),
                      controller=str(header.get("CTRLNAME", "unknown")),

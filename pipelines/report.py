@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import contrast, figures, io, process, telemetry, uncertainty
+from . import adi, contrast, figures, io, process, telemetry, uncertainty
 from .errors import PipelineInputError
 from .outputs import API, OutputFolder
 
@@ -57,19 +57,19 @@ def build_report(directory: str | Path, out: str | Path | None = None, *, overwr
     ``overrides`` are :class:`~pipelines.process.ContrastSettings` fields (e.g. ``nbranch``).
     """
     root, psf, summary, settings = _read_dataset(directory, overrides)
-    out = Path(out) if out else root / "report"
+    halves, tele, strehl_inputs = _read_halves(root), _read_telemetry(root), _read_strehl_inputs(root)
+    out = Path(out) if out else root / "report"  # every input read and checked: now the folder
     folder = OutputFolder(out, "report", overwrite=overwrite, labels=_labels or API)
     with folder.writing():
         figdir = out / "figures"
         result = {"dataset": str(root), "outputs": str(out)}
-        pair = _contrast(root, out, figdir, psf, settings)
+        pair = _contrast(halves, out, figdir, psf, settings)
         result.update(process.pair_summary(pair, settings))
-        tele = _read_telemetry(root)
         if tele:
             frames = summary.get("n_frames") or {}
             blocks = min(frames.values()) if frames else DEFAULT_BLOCKS
             result["table1"] = _telemetry(tele, out, figdir, pair.gain_3lod, int(blocks))
-        result["strehl"] = _strehl(root, figdir, tele)
+        result["strehl"] = _strehl(strehl_inputs, psf, figdir, tele)
         io.write_json(out / "report.json", result)
     return result
 
@@ -96,7 +96,7 @@ def contrast_gain(directory: str | Path, **overrides) -> process.PairResult:
         :class:`~pipelines.uncertainty.Estimate` of ln gain (``.interval(0.68)``), the curves.
     """
     root, psf, _, settings = _read_dataset(directory, overrides)
-    return _pair(root, psf, settings)
+    return _pair(psf, settings, _read_halves(root))
 
 
 def _read_dataset(directory: str | Path, overrides: dict) -> tuple[Path, np.ndarray, dict, process.ContrastSettings]:
@@ -109,18 +109,26 @@ def _read_dataset(directory: str | Path, overrides: dict) -> tuple[Path, np.ndar
     return root, psf, summary, settings_from_summary(summary, psf, **overrides)
 
 
-def _pair(root: Path, psf: np.ndarray, settings: process.ContrastSettings) -> process.PairResult:
-    cubes = {h: io.read_cube(root / h / "cube.fits") for h in HALVES}
-    angles = {h: io.read_angles(root / h / "angles.fits") for h in HALVES}
+def _read_halves(root: Path) -> dict:
+    """Both halves' cubes and angles and the vortex transmission (None when absent), checked."""
+    halves = {"cubes": {h: io.read_cube(root / h / "cube.fits") for h in HALVES},
+              "angles": {h: io.read_angles(root / h / "angles.fits") for h in HALVES}}
+    for h in HALVES:
+        adi.check_cube_angles(halves["cubes"][h], halves["angles"][h], f"{h} cube")
     trans_path = root / "transmission.fits"
-    trans = io.read_transmission(trans_path) if trans_path.is_file() else None
+    halves["transmission"] = io.read_transmission(trans_path) if trans_path.is_file() else None
+    return halves
+
+
+def _pair(psf: np.ndarray, settings: process.ContrastSettings, halves: dict) -> process.PairResult:
+    cubes, angles = halves["cubes"], halves["angles"]
     return process.process_pair(cubes["integrator"], angles["integrator"], cubes["predictor"],
-                                angles["predictor"], psf, settings, transmission=trans)
+                                angles["predictor"], psf, settings, transmission=halves["transmission"])
 
 
-def _contrast(root: Path, out: Path, figdir: Path, psf: np.ndarray,
+def _contrast(halves: dict, out: Path, figdir: Path, psf: np.ndarray,
               settings: process.ContrastSettings) -> process.PairResult:
-    pair = _pair(root, psf, settings)
+    pair = _pair(psf, settings, halves)
     io.write_csv(out / "contrast.csv", process.pair_columns(pair))
     for half, curve in zip(HALVES, (pair.integrator, pair.predictor)):
         io.write_fits(out / f"final_frame_{half}.fits", curve.final_frame,
@@ -253,18 +261,25 @@ def _psds(tele: dict[str, io.Telemetry], figdir: Path) -> None:
 # Strehl part
 
 
-def _strehl(root: Path, figdir: Path, tele: dict[str, io.Telemetry]) -> dict:
+def _read_strehl_inputs(root: Path) -> dict:
+    """The perfect PSF and each half's non-coronagraphic cutouts, where present, checked."""
     perfect_path = root / "psf_perfect.fits"
+    if not perfect_path.is_file():
+        return {}
+    found = {h: root / h / "noncoro.fits" for h in HALVES}
+    return {"perfect": io.read_psf(perfect_path),
+            "noncoro": {h: io.read_cube(p) for h, p in found.items() if p.is_file()}}
+
+
+def _strehl(inputs: dict, psf: np.ndarray, figdir: Path, tele: dict[str, io.Telemetry]) -> dict:
     result: dict = {}
     values = {}
-    if perfect_path.is_file():
-        perfect = io.read_psf(perfect_path)
-        result["psf"] = telemetry.strehl_ratio(io.read_psf(root / "psf.fits"), perfect)
-        for h in HALVES:
-            path = root / h / "noncoro.fits"
-            if path.is_file():
-                values[h] = telemetry.strehl_series(io.read_cube(path), perfect)
-                result[f"{h}_median"] = float(np.median(values[h]))
+    if inputs:
+        perfect = inputs["perfect"]
+        result["psf"] = telemetry.strehl_ratio(psf, perfect)
+        for h, cube in inputs["noncoro"].items():
+            values[h] = telemetry.strehl_series(cube, perfect)
+            result[f"{h}_median"] = float(np.median(values[h]))
     if values:
         figures.strehl_histograms(values, figdir / "strehl_histograms")
     elif tele and all("strehl_h" in t.streams for t in tele.values()):
