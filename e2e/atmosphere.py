@@ -470,12 +470,31 @@ def slow_boiling_times_s(boiling_time_s: float, cutoff_per_m: float):
     return times
 
 
+def translating_boiling_times_s(specs: list[LayerSpec], boiling_time_s: float, cutoff_per_m: float):
+    """The ``"translating"`` decorrelation times: one group per layer (its Cn2 share), each
+    boiling as ``"slow"`` does; the layers' winds move them (:func:`group_velocities_mps`)."""
+    cn2 = np.array([s.cn2_fraction for s in specs])[:, None]
+
+    def times(kr: np.ndarray):
+        tau = boiling_time_s * (kr / cutoff_per_m) ** BOILING_EXPONENT
+        return cn2, np.repeat(tau[None, :], len(specs), axis=0)
+    return times
+
+
 def decorrelation_times(cfg: AtmosphereConfig, specs: list[LayerSpec], tau0_s: float, cutoff_per_m: float):
     """The evolving part's decorrelation times of ``cfg.evolution`` (a function of |k|, cycles
     per m, giving (Cn2 weight (groups, 1), tau_k (groups, modes)))."""
     if cfg.evolution == "slow":
         return slow_boiling_times_s(cfg.boiling_time_s, cutoff_per_m)
+    if cfg.evolution == "translating":
+        return translating_boiling_times_s(specs, cfg.boiling_time_s, cutoff_per_m)
     return wind_matched_times_s(specs, tau0_s)
+
+
+def group_velocities_mps(cfg: AtmosphereConfig, specs: list[LayerSpec]) -> np.ndarray | None:
+    """Velocity (vx, vy) in m/s of each group of :func:`decorrelation_times` (the layers' winds
+    for ``"translating"``), or None where the evolving part stays in place."""
+    return np.array([s.velocity_mps for s in specs]) if cfg.evolution == "translating" else None
 
 
 class EvolvingTurbulence:
@@ -489,8 +508,9 @@ class EvolvingTurbulence:
     (the variances add), which saves random draws."""
 
     def __init__(self, n_pupil: int, pixel_m: float, band: ControllableBand, frozen_fraction: float,
-                 outer_scale_m: float, rng: np.random.Generator, decorrelation):
+                 outer_scale_m: float, rng: np.random.Generator, decorrelation, velocity_mps=None):
         self.n, self.rng, self.t_s = n_pupil, rng, None
+        self.velocity_mps = None if velocity_mps is None else np.asarray(velocity_mps, dtype=float)
         k = band.frequencies
         ky, kx = np.meshgrid(k, k, indexing="ij")
         half = (ky > 0) | ((ky == 0) & (kx > 0))  # one of each pair (k, -k), not k = 0
@@ -525,6 +545,9 @@ class EvolvingTurbulence:
                     a = np.exp(-dt / self.tau_s)
                     self._decay_dt = dt
                     self._decay, self._kick = a.astype(np.float32), (np.sqrt(1 - a * a) * self.sigma).astype(np.float32)
+                    if self.velocity_mps is not None:  # each group moves with its wind: exp(-2 pi i k.v dt)
+                        shift = np.outer(self.velocity_mps[:, 0], self.kx) + np.outer(self.velocity_mps[:, 1], self.ky)
+                        self._decay = (a * np.exp(-2j * np.pi * shift * dt)).astype(np.complex64)
                 self.state = self._decay * self.state + self._kick * self._normal()
         self.t_s = t_s
 
@@ -579,7 +602,8 @@ class Atmosphere:
         self.tau0_s = coherence_time_s(self.specs, float(self.seeing.values_m[0]))
         decorrelation = decorrelation_times(cfg, self.specs, self.tau0_s, control_limit_per_m)
         self.evolving = None if f == 1.0 else EvolvingTurbulence(
-            n_pupil, pixel_m, band, f, cfg.outer_scale_m, np.random.default_rng(root + (99,)), decorrelation)
+            n_pupil, pixel_m, band, f, cfg.outer_scale_m, np.random.default_rng(root + (99,)), decorrelation,
+            group_velocities_mps(cfg, self.specs))
         self._weights = np.array([np.sqrt(s.cn2_fraction) for s in self.specs])
         self._period = np.array([layer.period_s for layer in self.layers])
         m = 2 * len(self.layers)

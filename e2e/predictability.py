@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .atmosphere import SeeingSeries, coherence_time_s, decorrelation_times, layer_specs, von_karman_psd
+from .atmosphere import (SeeingSeries, coherence_time_s, decorrelation_times, group_velocities_mps, layer_specs,
+                         von_karman_psd)
 from .config.system import AtmosphereConfig
 
 GRID_STEP_PER_D = 0.25
@@ -52,7 +53,10 @@ def ring_errors(cfg: AtmosphereConfig, diameter_m: float, cutoff_per_m: float, l
     if f < 1:
         cn2, tau = decorrelation_times(cfg, specs, coherence_time_s(specs, r0), cutoff_per_m)(kr)
         a = np.exp(-lag_s / tau)  # (groups, modes)
-        hold += 2 * (1 - f) * psd * np.sum(cn2 * (1 - a), axis=0)
+        velocity = group_velocities_mps(cfg, specs)
+        turn = 1.0 if velocity is None else np.cos(2 * np.pi * (np.outer(velocity[:, 0], kx)
+                                                                + np.outer(velocity[:, 1], ky)) * lag_s)
+        hold += 2 * (1 - f) * psd * np.sum(cn2 * (1 - a * turn), axis=0)  # c(t+L) = a e^(-i w L) c(t) + noise
         perfect += (1 - f) * psd * np.sum(cn2 * (1 - a * a), axis=0)
     theta = kr * diameter_m
     seps = np.asarray(separations_lod, dtype=float)

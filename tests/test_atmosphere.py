@@ -443,3 +443,25 @@ def test_fused_atmosphere_equals_the_sum_of_its_layers(rng):
     for t in times:
         direct = sum(np.sqrt(s.cn2_fraction) * layer.opd_m(t) for s, layer in zip(atm.specs, atm.layers))
         np.testing.assert_allclose(atm.opd_m(t), direct * 0.2 ** (-5 / 6), rtol=1e-5, atol=1e-12)
+
+
+def test_the_translating_evolution_moves_with_the_wind():
+    """``evolution = "translating"`` (Srinath et al. 2015): with no frozen share and boiling far
+    slower than the step, the evolving OPD 4 ms later is the same field moved by v dt. A wind of
+    one pixel per 4 ms along +x (85.5 m/s): the field at t + dt, column x + 1, equals the field at
+    t, column x (to the boiling's kick: 4e-4 of the field, measured); the in-place "slow" (0.26)
+    sky does not move."""
+    from e2e.atmosphere import Atmosphere
+    from e2e.config import AtmosphereConfig
+
+    n, width, dt = 32, 10.95, 4e-3
+    speed = width / n / dt  # one pixel per step
+    moved = {}
+    for evolution in ("translating", "slow"):
+        cfg = AtmosphereConfig(profile="single", wind_speed_mps=speed, wind_direction_deg=0.0, frozen_fraction=0.0,
+                               evolution=evolution, boiling_time_s=1e4)
+        atm = Atmosphere(cfg, n, width, np.random.default_rng(5), control_limit_per_m=0.5 / 0.56)
+        a, b = atm.evolving.opd_m(1.0), atm.evolving.opd_m(1.0 + dt)
+        moved[evolution] = np.std(b[:, 1:] - a[:, :-1]) / np.std(a)
+    assert moved["translating"] < 2e-3
+    assert moved["slow"] > 0.05

@@ -18,7 +18,7 @@ def ring_power(opd: np.ndarray, width_m: float, low_lod: float, high_lod: float)
     return float(np.sum(np.abs(np.fft.fft2(opd * np.outer(w, w)))[(r >= low_lod) & (r < high_lod)] ** 2))
 
 
-@pytest.mark.parametrize("evolution, frozen", [("slow", 0.3), ("wind_matched_ar1", 0.3), ("slow", 1.0)])
+@pytest.mark.parametrize("evolution, frozen", [("slow", 0.3), ("wind_matched_ar1", 0.3), ("slow", 1.0), ("translating", 0.0)])
 def test_hold_error_matches_the_simulated_sky(evolution, frozen):
     """The hold error over 2 ms relative to the phase variance, per ring, as the model computes it
     and as the Atmosphere gives it (KAON 303, winds doubled, a 21.9 m field so that the window's

@@ -82,11 +82,11 @@ class AtmosphereConfig(Section):
         "share of the controllable phase power (the DM's Fourier square) that moves as frozen flow with "
         "each layer's wind; the rest evolves in place as `evolution` says. 0.3: Poyneer, van Dam & Veran "
         "2009 measured 20-40 % on Keck and Altair telemetry. 1 = pure frozen flow (turbulence played on a DM)"))
-    evolution: Literal["slow", "wind_matched_ar1"] = Field("slow", description=(
+    evolution: Literal["slow", "translating", "wind_matched_ar1"] = Field("slow", description=(
         "how the share that is not frozen flow evolves, each Fourier mode an AR(1) in place: 'slow', on "
         "the time scale of turbulent eddies, tau_k = boiling_time_s (|k| / k_cutoff)^(-2/3); "
         "'wind_matched_ar1' (earlier versions), decorrelating over tau0 as fast as the wind would move it, "
-        "a sky no predictor can predict beyond the frozen share"))
+        "a sky no predictor can predict beyond the frozen share; 'translating': the same slow boiling, each layer's share moving with its wind as it boils (Srinath et al. 2015: every Fourier mode c_k(t + dt) = a_k exp(-2 pi i k.v dt) c_k(t) + noise), so every layer translates and only boiling is unpredictable"))
     boiling_time_s: float = Field(1.0, gt=0, le=1e4, description=(
         "decorrelation time of the 'slow' evolution at the DM's cutoff frequency (s), longer at larger "
         "scales (k^(-2/3)). Choice: frozen flow is accurate over 1-10 ms (Schoeck & Spillar 2000) and wind "
