@@ -5,8 +5,8 @@ A contrast gain at a separation is G = C_int / C_pred = (s_int T_pred) / (s_pred
 threshold and ``starphot`` cancel (identical settings), leaving the two ring noises s (std of
 n aperture sums) and the two ADI throughputs T. We work with ln G.
 
-* **Noise.** For n independent Gaussian aperture sums, var(ln s) = 1 / (2 (n - 1)) (the
-  chi-square law of a sample variance). Two things correlate them. Neighbouring apertures of a
+* **Noise.** For n independent Gaussian aperture sums, var(ln s) = psi'((n - 1) / 2) / 4 (the
+  chi-square law of a sample variance; 1 / (2 (n - 1)) at large n, written below for short). Two things correlate them. Neighbouring apertures of a
   ring (a FWHM apart) share speckles: for Gaussian sums of correlation R(d) at distance d,
   var(ln s) = S(0) / (2 (n - 1)) with S(d) = sum_j R(sqrt(d^2 + (j a)^2))^2 over the ring's
   apertures j (spacing a); and the two halves share speckles (static and quasi-static ones
@@ -15,10 +15,12 @@ n aperture sums) and the two ADI throughputs T. We work with ln G.
   2 S_ip) / (2 (n - 1)). The R are measured on the two final frames themselves (their maps of
   aperture sums, each divided by its radial profile of standard deviation), so nothing is
   assumed about the speckles. Samples at radial distance d covary by the same formula at d.
-* **Throughput.** Each branch of fake companions measures T independently:
-  var(ln T) = var_branches(ln T_b) / n_branch (ddof 1) at each throughput sample, interpolated
-  linearly onto the noise samples; the two halves add. With one branch it cannot be measured
-  and counts as 0 (the summary says so).
+* **Throughput.** Each branch of fake companions measures T independently, and puts its
+  companions at the same positions in both halves: var(ln T_int - ln T_pred) =
+  var_branches(ln T_int,b - ln T_pred,b) / n_branch (ddof 1) at each throughput sample,
+  interpolated linearly onto the noise samples (the halves' errors correlate, 0.87-0.99 in the
+  paired protocol, so adding each half's variance was about twice too wide; issue 19). With one
+  branch it cannot be measured and counts as 0 (the summary says so).
 * **A separation range** (the mean of ln G over 3-7 lambda/D): the variance of the mean of the
   samples, with the noise covariance between samples above and the throughput errors of the
   fake-companion separations (independent) carried through the linear interpolation.
@@ -35,7 +37,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+from scipy import special, stats
 
 #: coverage of the two intervals reported
 LEVELS = (0.68, 0.95)
@@ -174,8 +176,16 @@ def noise_covariance(curve_int, curve_pred) -> np.ndarray:
             n_kl, a = 0.5 * (n_ap[k] + n_ap[l]), 0.5 * (spacing[k] + spacing[l])
             n_j = int(round(n_kl))
             s = (_s(r_aa, d, a, n_j, True) + _s(r_bb, d, a, n_j, True) - 2 * _s(r_ab, d, a, n_j, False))
-            cov[k, l] = cov[l, k] = max(s, 0.0) / (2 * (n_kl - 1)) if n_kl > 2 else np.nan
+            cov[k, l] = cov[l, k] = max(s, 0.0) * log_std_variance(n_kl) if n_kl > 2 else np.nan
     return cov
+
+
+def log_std_variance(n: float) -> float:
+    """var(ln s) of the standard deviation s of n independent Gaussian values, exactly:
+    (n - 1) s^2 / sigma^2 is chi-square with n - 1 degrees of freedom, whose log has variance
+    psi'((n - 1) / 2), so var(ln s) = psi'((n - 1) / 2) / 4 (1 / (2 (n - 1)) is its large-n
+    limit, 7 % low at n = 15)."""
+    return float(special.polygamma(1, (n - 1) / 2.0) / 4.0)
 
 
 def throughput_log_variance(curve) -> np.ndarray:
@@ -193,12 +203,29 @@ def _interp_weights(x: np.ndarray, xp: np.ndarray) -> np.ndarray:
     return np.array([np.interp(x, xp, eye[i]) for i in range(len(xp))]).T
 
 
+def paired_throughput_log_variance(curve_int, curve_pred) -> np.ndarray | None:
+    """var of the mean over branches of ln T_int,b - ln T_pred,b at each fake-companion separation,
+    from the branch-wise differences (ddof 1): each branch puts its companions at the same
+    positions in both halves, so the halves' throughput errors correlate (0.87-0.99 measured in
+    the paired protocol) and their difference scatters less than either. None when the halves'
+    branches do not match one to one (then each half's variance adds)."""
+    a, b = curve_int.throughput_branches, curve_pred.throughput_branches
+    if a is None or b is None or a.shape != b.shape or a.shape[0] < 2 or not np.allclose(
+            curve_int.throughput_sep_px, curve_pred.throughput_sep_px):
+        return None
+    diff = np.log(np.maximum(a, MIN_THROUGHPUT)) - np.log(np.maximum(b, MIN_THROUGHPUT))
+    return diff.var(axis=0, ddof=1) / a.shape[0]
+
+
 def log_gain_covariance(curve_int, curve_pred) -> np.ndarray:
     """Covariance of ln G between the separation samples of a pair of curves with identical
-    settings: the noise part plus both throughputs' (module docstring)."""
+    settings: the noise part plus the throughputs' (module docstring), from the branch-wise
+    differences of the halves where their branches match."""
     cov = noise_covariance(curve_int, curve_pred)
-    for curve in (curve_int, curve_pred):
-        var_t = throughput_log_variance(curve)
+    paired = paired_throughput_log_variance(curve_int, curve_pred)
+    terms = [(curve_int, paired)] if paired is not None else [(c, throughput_log_variance(c))
+                                                               for c in (curve_int, curve_pred)]
+    for curve, var_t in terms:
         if var_t.size:
             w = _interp_weights(np.asarray(curve.sep_px, float), np.asarray(curve.throughput_sep_px, float))
             cov = cov + (w * var_t) @ w.T

@@ -131,3 +131,38 @@ def test_ratio_of_medians_interval_covers_on_blocked_series():
         lo, hi = est.interval(0.68)
         hits.append(lo <= np.log(1.2) <= hi)
     assert np.mean(hits) == pytest.approx(0.68, abs=0.08)
+
+
+@pytest.mark.parametrize("n", [3, 5, 15])
+def test_the_log_of_a_sample_std_has_the_exact_variance(n):
+    """var(ln s) of n Gaussian values against 40000 draws: psi'((n - 1) / 2) / 4 within 3 %; the
+    large-n 1 / (2 (n - 1)) is 39 %, 22 % and 7 % low at n = 3, 5 and 15."""
+    from pipelines.uncertainty import log_std_variance
+
+    s = np.random.default_rng(n).standard_normal((40000, n)).std(axis=1, ddof=1)
+    measured = np.log(s).var()
+    assert log_std_variance(n) == pytest.approx(measured, rel=0.03)
+    if n <= 5:
+        assert 1 / (2 * (n - 1)) < 0.8 * measured
+
+
+def test_the_throughput_term_uses_the_halves_branch_wise_differences():
+    """Branches at the same positions in both halves, their throughput errors correlated at 0.95:
+    the term is the variance of the differences over branches / n_branch, about a tenth of what
+    the two halves' variances add to; halves whose branches do not match fall back to the sum."""
+    from types import SimpleNamespace
+
+    from pipelines.uncertainty import paired_throughput_log_variance, throughput_log_variance
+
+    rng = np.random.default_rng(2)
+    common = rng.normal(0, 0.1, (8, 5))
+    own = rng.normal(0, 0.1 * np.sqrt(1 / 0.95 - 1), (2, 8, 5))
+    seps = np.linspace(5, 25, 5)
+    a = SimpleNamespace(throughput_branches=0.6 * np.exp(common + own[0]), throughput_sep_px=seps)
+    b = SimpleNamespace(throughput_branches=0.5 * np.exp(common + own[1]), throughput_sep_px=seps)
+    paired = paired_throughput_log_variance(a, b)
+    diff = np.log(a.throughput_branches) - np.log(b.throughput_branches)
+    np.testing.assert_allclose(paired, diff.var(axis=0, ddof=1) / 8)
+    assert np.all(paired < 0.3 * (throughput_log_variance(a) + throughput_log_variance(b)))
+    b.throughput_branches = b.throughput_branches[:6]
+    assert paired_throughput_log_variance(a, b) is None
