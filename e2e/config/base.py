@@ -65,7 +65,9 @@ def format_validation_error(err: ValidationError, data: dict | None = None, sour
         return f"{where}unknown key '{path}' (check the spelling; see configs/keck_pywfs.toml for every key)."
     if kind == "missing":
         return f"{where}missing required key '{path}'."
-    value = _lookup(data, tuple(clean)) if data is not None else first.get("input")
+    value = _lookup(data, tuple(clean)) if data is not None else None
+    if value is None:  # not in the file as written (set by another key, e.g. target.mag_h): pydantic's
+        value = first.get("input")
     msg = first["msg"]
     if msg.startswith("Value error, "):
         msg = msg[len("Value error, "):]

@@ -28,6 +28,14 @@ to minutes; beyond an hour and 10000 coadds a frame's sky time overflows nothing
 (choice)."""
 
 
+MAX_ABERRATION_NM = 10_000.0
+"""Ceiling on the science path's static and quasi-static aberrations (nm RMS): 10 um is beyond
+any optics an AO system serves (choice)."""
+
+MAX_POINTING_MAS = 10_000.0
+"""Ceiling on a pointing offset or jitter (mas): 10 arcsec, beyond NIRC2's narrow field (choice)."""
+
+
 class ObservationConfig(Section):
     """``[observation]``: one ADI dataset, integrator half then predictor half."""
 
@@ -100,7 +108,7 @@ class ScienceConfig(Section):
         "grid (choice; raise it for full 1024 px frames in K, see docs/SCIENCE.md)."
     )
     ncpa_rms_nm: float = Field(
-        50.0, ge=0, description="Static non-common-path aberrations, RMS over the pupil, tip/tilt "
+        50.0, ge=0, le=MAX_ABERRATION_NM, description="Static non-common-path aberrations, RMS over the pupil, tip/tilt "
         "removed (choice: order of magnitude of NIRC2's, not measured in the paper)."
     )
     ncpa_calibrated: bool = Field(
@@ -112,22 +120,22 @@ class ScienceConfig(Section):
         2.0, ge=0, le=6, description="NCPA PSD ~ f^-index (choice: 2, polished optics)."
     )
     quasistatic_rms_nm: float = Field(
-        20.0, ge=0, description="Quasi-static aberrations, stationary RMS (choice)."
+        20.0, ge=0, le=MAX_ABERRATION_NM, description="Quasi-static aberrations, stationary RMS (choice)."
     )
     quasistatic_power_law: float = Field(
         2.0, ge=0, le=6, description="Quasi-static PSD ~ f^-index (choice)."
     )
     quasistatic_timescale_s: float = Field(
-        600.0, gt=0, description="Correlation time of the quasi-static aberrations, an "
+        600.0, gt=0, le=1e6, description="Correlation time of the quasi-static aberrations, an "
         "Ornstein-Uhlenbeck process (choice: minutes, as the issue asks)."
     )
     pointing_offset_x_mas: float = Field(
-        0.0, description="Static offset of the star from the vortex centre along x (mas); "
+        0.0, ge=-MAX_POINTING_MAS, le=MAX_POINTING_MAS, description="Static offset of the star from the vortex centre along x (mas); "
         "QACITS keeps it near 0 (paper)."
     )
-    pointing_offset_y_mas: float = Field(0.0, description="The same along y (mas).")
+    pointing_offset_y_mas: float = Field(0.0, ge=-MAX_POINTING_MAS, le=MAX_POINTING_MAS, description="The same along y (mas).")
     jitter_mas: float = Field(
-        0.0, ge=0, description="Residual pointing jitter on the vortex, RMS per axis, drawn per "
+        0.0, ge=0, le=MAX_POINTING_MAS, description="Residual pointing jitter on the vortex, RMS per axis, drawn per "
         "snapshot (mas; choice: 0, perfect centring)."
     )
     subarray_px: int = Field(
@@ -136,7 +144,7 @@ class ScienceConfig(Section):
         "the cost (choice)."
     )
     pxscale_mas: float = Field(
-        9.971, gt=0, description="NIRC2 narrow camera after 2015-04-13 (SOURCES.md, Service et al. 2016)."
+        9.971, gt=0, le=1000, description="NIRC2 narrow camera after 2015-04-13 (SOURCES.md, Service et al. 2016)."
     )
     itime_s: float = Field(0.3, gt=0, le=MAX_ITIME_S, description="Integration per coadd (s; paper).")
     coadds: int = Field(90, ge=1, le=MAX_COADDS, description="Coadds per frame (paper).")
@@ -145,7 +153,7 @@ class ScienceConfig(Section):
         "mode (choice: 0.5 s, see docs/SCIENCE.md)."
     )
     snapshot_every: int = Field(
-        10, ge=1, description="AO frames between coronagraphic snapshots (choice: 10 ms at 1 kHz)."
+        10, ge=1, le=100_000, description="AO frames between coronagraphic snapshots (choice: 10 ms at 1 kHz)."
     )
     segments_per_frame: int | None = Field(
         None, ge=1, le=1000, description="The frame's ao_seconds_per_frame of AO is simulated as this "
@@ -172,10 +180,10 @@ class ScienceConfig(Section):
         "(paper: the full 1024 x 1024, even though subarray_px are simulated)."
     )
     read_noise_e: float = Field(
-        50.0, ge=0, description="Read noise per coadd (e-; SOURCES.md: ~45-50 e- CDS, second-hand)."
+        50.0, ge=0, le=10_000, description="Read noise per coadd (e-; SOURCES.md: ~45-50 e- CDS, second-hand)."
     )
-    gain_e_per_dn: float = Field(4.0, gt=0, description="e-/DN (SOURCES.md, before Nov 2023).")
-    dark_e_per_s: float = Field(0.1, ge=0, description="Dark current (e-/s; SOURCES.md: < 0.1).")
+    gain_e_per_dn: float = Field(4.0, gt=0, le=1000, description="e-/DN (SOURCES.md, before Nov 2023).")
+    dark_e_per_s: float = Field(0.1, ge=0, le=1e6, description="Dark current (e-/s; SOURCES.md: < 0.1).")
     throughput: float = Field(
         0.3, gt=0, le=1, description="Atmosphere + telescope + AO + NIRC2 + QE, excluding the Lyot "
         "stop, which the optics apply (choice, second-hand order of magnitude)."
@@ -184,14 +192,14 @@ class ScienceConfig(Section):
         0.3, ge=0, le=1, description="Warm telescope + AO emissivity (SOURCES.md: ~30 %, second-hand)."
     )
     warm_optics_temperature_k: float = Field(
-        275.0, gt=0, description="Temperature of the warm optics (K; choice: Maunakea night, 2 C)."
+        275.0, gt=0, le=400, description="Temperature of the warm optics (K; choice: Maunakea night, 2 C)."
     )
     sky_mag_arcsec2: float | None = Field(
-        None, description="Sky surface brightness (mag/arcsec^2); None: the band's (L' 2.91, "
+        None, ge=-5, le=30, description="Sky surface brightness (mag/arcsec^2); None: the band's (L' 2.91, "
         "SOURCES.md; K and Br gamma 13.5, second-hand)."
     )
     vortex_q: int = Field(
-        1024, ge=16, description="HCIPy multi-scale vortex sampling q: precomputed once, so the "
+        1024, ge=16, le=8192, description="HCIPy multi-scale vortex sampling q: precomputed once, so the "
         "accurate default costs nothing per snapshot (hcipy default)."
     )
 

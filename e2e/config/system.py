@@ -285,7 +285,7 @@ class ControllerConfig(Section):
         "absolute"))
     training_frames: int = Field(60_000, ge=10, le=POL_BUFFER_FRAMES, description=(
         "POL frames used to train the predictor (paper: 60 000 = 1 min for EOF, a few 1000 for RLMMSE)"))
-    retrain_every_s: float = Field(0.0, ge=0, description="retrain EOF on the latest frames every so many s; 0 = never")
+    retrain_every_s: float = Field(0.0, ge=0, le=3600, description="retrain EOF on the latest frames every so many s; 0 = never")
     forgetting: float = Field(1.0, gt=0, le=1, description="RLMMSE forgetting factor (1 = none)")
     pol_modal_gains: bool = Field(True, description=(
         "reconstruct the POL residual with the CM's LO/HO modal gains, as the paper does (\"the filtered "
