@@ -69,8 +69,9 @@ def test_starphot_is_the_flux_in_a_fwhm_aperture(dataset):
 
 def test_angles_stay_continuous_through_a_zenith_transit(tmp_path):
     """Near the zenith the parallactic angle crosses +-180 deg: the angles written stay continuous
-    (no 360 deg jump), so the total rotation is the real one."""
-    cfg = tiny_observation(target={"dec_deg": 22.0, "hour_angle_start_h": -0.03},
+    (no 360 deg jump), so the total rotation is the real one. The swap at transit (hour angle
+    -0.0563 h at the first frame), where the crossing is, so that the halves rotate alike."""
+    cfg = tiny_observation(target={"dec_deg": 22.0, "hour_angle_start_h": -0.0563},
                            observation={"frames_per_controller": 4, "drop_frames": 0})
     observe(cfg, tmp_path)
     angles = np.concatenate([fits.getdata(tmp_path / h / "angles.fits") for h in ("integrator", "predictor")])

@@ -52,9 +52,10 @@ def _check_series(value, name: str, low: float, high: float = float("inf")):
 PROFILE_LAYERS = {"kaon303": 7, "single": 1}
 """Layers of each turbulence profile (e2e.atmosphere: KAON 303's seven, or one)."""
 
-R0_RANGE_M = (0.01, 10.0)
+R0_RANGE_M = (0.01, 1000.0)
 """Physical range of r0 at 500 nm (m): 0.01 m is 10 arcsec of seeing, worse than any night an AO
-system closes on; above 10 m the turbulence is below 0.01 arcsec (choice, docs/SOURCES.md)."""
+system closes on; 1000 m is no turbulence at all, as a test that wants none sets it (choice,
+docs/SOURCES.md)."""
 
 
 class AtmosphereConfig(Section):
