@@ -6,10 +6,9 @@ and validates everything at once; every problem becomes a one-sentence :class:`C
 from __future__ import annotations
 
 import math
-
-import numpy as np
 from pathlib import Path
 
+import numpy as np
 from pydantic import Field, model_validator
 
 from ..actuators import controlled_actuators

@@ -195,7 +195,7 @@ class ScienceConfig(Section):
         275.0, gt=0, le=400, description="Temperature of the warm optics (K; choice: Maunakea night, 2 C)."
     )
     sky_mag_arcsec2: float | None = Field(
-        None, ge=-5, le=30, description="Sky surface brightness (mag/arcsec^2); None: the band's (L' 2.91, "
+        None, ge=-5, le=50, description="Sky surface brightness (mag/arcsec^2; 50: no sky, as the tests set 40); None: the band's (L' 2.91, "
         "SOURCES.md; K and Br gamma 13.5, second-hand)."
     )
     vortex_q: int = Field(
