@@ -175,8 +175,10 @@ def match_rotation(angles_int: np.ndarray, angles_pred: np.ndarray) -> tuple[sli
         allowed = ROTATION_TOLERANCE * np.minimum(r_int[:, None], r_pred[None, :]) + 1e-9
         if not np.any(diff <= allowed):
             continue
+        # frames between each pair of runs and the switch: the integrator's end, the predictor's start
         distance = (r_int.size - 1 - np.arange(r_int.size))[:, None] + np.arange(r_pred.size)[None, :]
-        order = np.lexsort((distance.ravel(), np.round(diff, 6).ravel()))  # least mismatch (1e-6 deg), then nearest the switch
+        # the least mismatch (to 1e-6 deg), then the nearest the switch
+        order = np.lexsort((distance.ravel(), np.round(diff, 6).ravel()))
         best = next(k for k in order if diff.ravel()[k] <= allowed.ravel()[k])
         i, j = divmod(int(best), r_pred.size)
         return slice(i, i + n), slice(j, j + n)

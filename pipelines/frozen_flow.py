@@ -26,8 +26,9 @@ Here, on POL commands (frames x actuators, any unit of OPD):
    ``NULL_DRAWS`` sign-flipped copies of the excess reaches (each segment's excess multiplied by
    +1 or -1, half of each: under no frozen flow the segments' excesses are even in sign, so the
    copies sample the best score noise alone reaches, every velocity searched included; a layer's
-   peak cancels in them; the threshold is scaled up for the segments' overlap). Its power, counted over a peak widened with the layer's speed
-   (``APERTURE_SPREAD``), is then cleared before the next search (at most ``max_layers``).
+   peak cancels in them; the threshold is scaled up for the segments' overlap). Its power,
+   counted over a peak widened with the layer's speed (``APERTURE_SPREAD``), is then cleared
+   before the next search (at most ``max_layers``).
 
 The share so measured is below the true frozen share by the power of the unresolved modes
 (the low spatial frequencies, where k.v is small) and of the layers too weak to be found in the
