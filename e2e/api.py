@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from .config import Config, ConfigError
+from .config import Config, ConfigError, require_observable
 from .config import load_config as _load_config
 from .telemetry import Telemetry
 
@@ -120,10 +120,8 @@ def check_simulation(cfg: Config, seconds: float, predictor: bool, label: str) -
     if seconds <= cfg.loop.settle_s:
         raise ConfigError(f"{label} is invalid: it must be longer than loop.settle_s = {cfg.loop.settle_s:g} s, "
                           "the closing transient every statistic leaves out.")
-    if predictor and cfg.predictor is None:
-        raise ConfigError("--predictor needs a [predictor] section in the config.")
-    if predictor and cfg.controller.kind != "integrator":
-        raise ConfigError("--predictor runs [controller] first: it must be the integrator.")
+    if predictor:
+        require_observable(cfg, "--predictor")
 
 
 def simulate(cfg: Config, seconds: float | None = None, predictor: bool = False,

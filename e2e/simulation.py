@@ -10,7 +10,7 @@ import numpy as np
 
 from . import __version__
 from .atmosphere import Atmosphere
-from .config import Config, ConfigError, ControllerConfig
+from .config import Config, ControllerConfig, require_observable
 from .control import LeakyIntegrator
 from .control.predictive import make_controller
 from .frozen_share import PolRecorder, measured_frozen_share
@@ -117,10 +117,8 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
     protocol on sky. The summary then reports both parts and their ratios."""
     seconds = cfg.loop.seconds if seconds is None else seconds
     n_frames = max(int(round(seconds * cfg.wfs.frame_rate_hz)), 1)
-    if with_predictor and cfg.predictor is None:
-        raise ConfigError("--predictor needs a [predictor] section in the config.")
-    if with_predictor and cfg.controller.kind != "integrator":
-        raise ConfigError("--predictor runs [controller] first: it must be the integrator.")
+    if with_predictor:
+        require_observable(cfg, "--predictor")
     t0 = time.perf_counter()
     system = build_system(cfg)
     ij, rate = system.dm.actuator_ij, cfg.wfs.frame_rate_hz

@@ -105,44 +105,15 @@ def check_imlib(imlib: str) -> None:
 # parallactic rotation
 
 
+def _unwrapped_deg(angles: np.ndarray) -> np.ndarray:
+    """Angles (deg) made continuous through +-180 deg."""
+    return np.rad2deg(np.unwrap(np.deg2rad(np.asarray(angles, dtype=float))))
+
+
 def total_rotation(angles: np.ndarray) -> float:
     """Total parallactic rotation (deg) of a sequence: max - min of the unwrapped angles."""
-    a = np.rad2deg(np.unwrap(np.deg2rad(np.asarray(angles, dtype=float))))
+    a = _unwrapped_deg(angles)
     return float(a.max() - a.min()) if a.size else 0.0
-
-
-def trim_to_rotation(angles: np.ndarray, rotation_deg: float, keep: str = "first") -> slice:
-    """Slice of the longest run of frames (from the start or the end) rotating <= ``rotation_deg``.
-
-    ``keep='first'`` keeps frames 0..k-1, ``keep='last'`` keeps the last k frames. A 1e-6 deg
-    tolerance absorbs rounding.
-    """
-    if keep not in ("first", "last"):
-        raise ValueError("keep must be 'first' or 'last'")
-    a = np.asarray(angles, dtype=float)
-    n = a.size
-    seq = a if keep == "first" else a[::-1]
-    k = n
-    while k > 1 and total_rotation(seq[:k]) > rotation_deg + 1e-6:
-        k -= 1
-    return slice(0, k) if keep == "first" else slice(n - k, n)
-
-
-def closest_rotation_count(angles: np.ndarray, rotation_deg: float, keep: str = "first") -> slice:
-    """Like :func:`trim_to_rotation` but keeps the run whose rotation is *closest* to the target.
-
-    With discrete frames the rotation cannot match exactly; this picks k or k+1 frames, whichever
-    rotates closer to ``rotation_deg``.
-    """
-    s = trim_to_rotation(angles, rotation_deg, keep)
-    a = np.asarray(angles, dtype=float)
-    k = s.stop - s.start
-    if k == a.size:
-        return s
-    seq = a if keep == "first" else a[::-1]
-    if abs(total_rotation(seq[:k + 1]) - rotation_deg) < abs(total_rotation(seq[:k]) - rotation_deg):
-        k += 1
-    return slice(0, k) if keep == "first" else slice(a.size - k, a.size)
 
 
 ROTATION_TOLERANCE = 0.05
@@ -152,8 +123,7 @@ ROTATION_TOLERANCE = 0.05
 
 def _window_rotations(angles: np.ndarray, n: int) -> np.ndarray:
     """Total rotation of every run of ``n`` consecutive frames (start 0, 1, ...)."""
-    a = np.rad2deg(np.unwrap(np.deg2rad(np.asarray(angles, dtype=float))))
-    windows = np.lib.stride_tricks.sliding_window_view(a, n)
+    windows = np.lib.stride_tricks.sliding_window_view(_unwrapped_deg(angles), n)
     return windows.max(axis=1) - windows.min(axis=1)
 
 

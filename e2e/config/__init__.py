@@ -118,13 +118,12 @@ class Config(Section):
         from pipelines.adi import match_rotation
         from pipelines.errors import PipelineInputError
 
-        from ..sky import pointing
+        from ..sky import parallactic_angles_deg
 
         obs, sc, t = self.observation, self.science, self.target
         n, drop = obs.frames_per_controller, obs.drop_frames
-        angles = np.degrees(np.unwrap(np.radians(
-            [pointing(t.dec_deg, t.hour_angle_start_h, i * sc.frame_period_s + sc.exposure_span_s / 2)[0]
-             for i in range(2 * n + drop)])))
+        angles = parallactic_angles_deg(t.dec_deg, t.hour_angle_start_h,
+                                        np.arange(2 * n + drop) * sc.frame_period_s + sc.exposure_span_s / 2)
         try:
             match_rotation(angles[:n], angles[n + drop:])
         except PipelineInputError as exc:
