@@ -2,27 +2,28 @@
 
 The KAON 303 seven-layer profile or a single layer. Each layer's phase power is split:
 
-- **Frozen flow** (``frozen_fraction`` f of the power in the controllable band, all of it
-  outside): the layer moves with its wind, unchanged. On Maunakea 20-40 % of the controllable
-  phase power moves as frozen flow (Poyneer, van Dam & Veran 2009, from Keck and Altair
-  telemetry; docs/SOURCES.md); the default f = 0.3 is the middle of that range.
+- **Frozen flow** (``frozen_fraction`` f of the power in the controllable band, default 0, and
+  all of it outside): the layer moves with its wind, unchanged.
 - **Evolving** (1 - f of the power in the controllable band, the DM's Fourier square
   ``|f_x|, |f_y| <= 1 / (2 pitch)``): each spatial Fourier mode k is a first-order autoregressive
-  process in place, ``c_k(t + dt) = a_k c_k(t) + sqrt(1 - a_k^2) n_k``, ``a_k = exp(-dt / tau_k)``
-  (Srinath et al. 2015, Opt. Express 23, 33335, boiling without their translation term). Two
-  models of its decorrelation time (``atmosphere.evolution``):
+  process, ``c_k(t + dt) = a_k c_k(t) + sqrt(1 - a_k^2) n_k``, ``a_k = exp(-dt / tau_k)``
+  (Srinath et al. 2015, Opt. Express 23, 33335). Three models (``atmosphere.evolution``):
 
-  - ``"slow"`` (default): slow evolution, the power no wind peak identifies (Poyneer, van Dam &
-    Veran 2009 find 60-80 % of it) boiling in place on the time scale of turbulent eddies, not of
-    the wind: ``tau_k = boiling_time_s (|k| / k_c)^(-2/3)``, ``k_c = 1 / (2 pitch)`` the DM's
-    cutoff, the Kolmogorov scaling of an eddy's turnover time with its size (tau ~ l^(2/3)
-    eps^(-1/3)); ``boiling_time_s`` (1 s at the cutoff) is a labelled choice with its range in
-    docs/SOURCES.md, bounded below by the 1-10 ms over which frozen flow is accurate (Schoeck &
-    Spillar 2000). The site's coherence time is then set by the translation of the frozen share,
+  - ``"translating"`` (default): Srinath et al.'s model whole, each layer's modes also moving
+    with its wind, ``a_k -> a_k exp(-2 pi i k.v dt)``: every layer translates and boils on top of
+    it, on the time scale of turbulent eddies, ``tau_k = boiling_time_s (|k| / k_c)^(-2/3)``,
+    ``k_c = 1 / (2 pitch)`` the DM's cutoff, the Kolmogorov scaling of an eddy's turnover time
+    with its size (tau ~ l^(2/3) eps^(-1/3)); ``boiling_time_s`` (1 s at the cutoff) is a
+    labelled choice with its range in docs/SOURCES.md, bounded below by the 1-10 ms over which
+    frozen flow is accurate (Schoeck & Spillar 2000). Measured as Poyneer, van Dam & Veran (2009)
+    measure Keck's telemetry (the power in each mode's wind peaks), the quickstart's sky holds
+    0.21 (their 0.2-0.4; docs/SCIENCE.md). The site's coherence time is set by the translation,
     as a MASS sees it.
-  - ``"wind_matched_ar1"`` (the model of earlier versions, kept to reproduce their results): the
-    evolving part decorrelates over the site's coherence time tau0 (0.314 r0 / v_eff) exactly as
-    much as the layer's frozen flow would, ``exp(-tau0 / tau_k) = J0(2 pi |k| v tau0)``, i.e.
+  - ``"slow"`` (the default before): the same boiling in place, not moving; only the frozen share
+    translates (f = 0.3 then, which measures 0.10 their way: below Keck's range).
+  - ``"wind_matched_ar1"`` (the model of earlier versions, kept to reproduce their results): in
+    place, decorrelating over the site's coherence time tau0 (0.314 r0 / v_eff) exactly as much
+    as the layer's frozen flow would, ``exp(-tau0 / tau_k) = J0(2 pi |k| v tau0)``, i.e.
     ``tau_k ~ 4 / (tau0 (2 pi |k| v)^2)``. It carries the wind's servo-lag error with white
     increments, so no predictor beats "hold the last value" on it: a sky that caps prediction by
     construction (docs/SCIENCE.md, "What the sky allows").
@@ -499,8 +500,9 @@ def group_velocities_mps(cfg: AtmosphereConfig, specs: list[LayerSpec]) -> np.nd
 
 class EvolvingTurbulence:
     """The evolving share (1 - f) of every layer's power in the controllable band: per Fourier
-    mode k of a grid of period twice the pupil, an AR(1) in place with decorrelation time tau_k
-    given by ``decorrelation`` (:func:`slow_boiling_times_s` or :func:`wind_matched_times_s`);
+    mode k of a grid of period twice the pupil, an AR(1) with decorrelation time tau_k
+    given by ``decorrelation`` (:func:`translating_boiling_times_s`, :func:`slow_boiling_times_s`
+    or :func:`wind_matched_times_s`), moving with ``velocity_mps`` where it is given;
     OPD in m at r0 = 1 m (500 nm).
 
     The field is real, so one mode of each pair (k, -k) is kept (``2 Re sum c_k exp(2 pi i k.x)``);

@@ -286,6 +286,22 @@ def connect_scheduler(scheduler: str):
         raise UserError(f"cannot reach the Dask scheduler {scheduler!r}: {exc}") from None
 
 
+def max_workers() -> int:
+    """The most local worker processes a run may start: four per core (choice: more only share the
+    cores and multiply the memory; 1e18 would fork until the machine runs out)."""
+    return 4 * (os.cpu_count() or 1)
+
+
+def check_workers(workers, labels: dict = CLI) -> None:
+    """A worker count (None: one per core) an integer from 1 to :func:`max_workers`, or one
+    sentence naming the option."""
+    if workers is None:
+        return
+    if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= max_workers():
+        raise UserError(f"{labels['workers']} = {workers!r} is invalid: it must be a whole number of processes from "
+                        f"1 to {max_workers()} (four per core of this machine).")
+
+
 def local_cluster(workers: int | None, n_tasks: int):
     """A Dask client of a LocalCluster of ``workers`` single-threaded processes (default: one per
     core, at most one per task), and the cluster."""
@@ -304,6 +320,7 @@ def run_campaign(campaign: Campaign, out: Path, workers: int | None = None, sche
     """Run every dataset not yet complete, then the campaign's products; returns the manifest.
     ``out`` is checked, and ``scheduler`` reached, before anything is written (``CampaignFolder``)."""
     out = Path(out)
+    check_workers(workers, labels)
     folder = CampaignFolder(out, campaign, resume=resume, overwrite=overwrite, labels=labels)
     folder.check()
     remote = connect_scheduler(scheduler) if scheduler else None

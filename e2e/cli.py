@@ -19,10 +19,19 @@ _SUBCOMMAND_MODULES = (
 )
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a bad option is one line (``pwfc: error: ...``, the command's ``--help``
+    named) and exit 2, as every other user error, instead of the usage and the error."""
+
+    def error(self, message: str):
+        print(f"pwfc: error: {self.prog}: {message} (see {self.prog} --help).", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
     import importlib
 
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="pwfc",
         description="Keck II PyWFS + NIRC2 vortex end-to-end simulator and ADI contrast pipelines.",
     )
@@ -43,7 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a bad option (2, one line printed)
+        return int(exc.code or 0)
     console = logging.StreamHandler()
     console.setLevel(logging.DEBUG if args.verbose else logging.WARNING)
     console.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))

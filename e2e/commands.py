@@ -7,7 +7,6 @@ import time
 from pathlib import Path
 
 from .config import config_warnings, load_config
-from .errors import UserError
 from .io import OutputFolder, atomic_write_json
 
 
@@ -159,8 +158,6 @@ def cmd_run(args) -> int:
 
     campaign = load_campaign(args.config, args.overrides)
     warn([d.config for d in campaign.datasets])
-    if args.workers is not None and args.workers < 1:
-        raise UserError(f"--workers {args.workers} must be at least 1.")
     out = Path(args.out or Path("runs") / Path(args.config).stem)
     t0 = time.perf_counter()
     manifest = run_campaign(campaign, out, args.workers, args.scheduler, args.resume, CampaignBars,

@@ -7,9 +7,11 @@ Fourier square; phase PSD W(k), :func:`e2e.atmosphere.von_karman_psd`):
 - the frozen share f translates, ``c(t + L) = c(t) exp(-2 pi i k.v_l L)``: holding the last value
   costs ``2 f w_l W (1 - cos 2 pi k.v_l L)``, a perfect predictor nothing (the cross-fades of the
   screen chain, over seconds, are neglected: they decorrelate a mode by < 1e-4 over 2 ms);
-- the evolving share 1 - f is an AR(1) in place, ``a = exp(-L / tau_k)`` (``tau_k`` of
-  ``atmosphere.evolution``): holding costs ``2 (1 - f) W (1 - a)``, and the best predictor of
-  an AR(1), ``a c(t)``, leaves ``(1 - f) W (1 - a^2)``.
+- the evolving share 1 - f is an AR(1), ``a = exp(-L / tau_k)`` (``tau_k`` of
+  ``atmosphere.evolution``), in place or (``"translating"``, the default) turning with its
+  layer's wind, ``a -> a exp(-2 pi i k.v_l L)``: holding costs ``2 (1 - f) W (1 - a cos 2 pi k.v_l L)``
+  (``cos = 1`` in place), and the best predictor of an AR(1), ``a c(t)`` (turned), leaves
+  ``(1 - f) W (1 - a^2)``.
 
 The bound at theta lambda/D is ``sqrt(sum hold / sum perfect)`` over the modes with
 ``|k| D`` in [theta - 1/2, theta + 1/2): a speckle at theta lambda/D comes from the spatial

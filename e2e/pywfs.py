@@ -242,6 +242,13 @@ class FastModulatedPyramid:
         return hcipy.Field(power.ravel().astype(float), self.output_grid)
 
 
+FLUX_FLOOR = 0.1
+"""The smallest frame flux the global normalisation divides by, as a fraction of the expected
+(noise-free) flux (choice): a frame of a faint star whose total falls below it holds a few
+photons, noise whatever the divisor; before, a total of ~0 (read noise) gave slopes of 1e30 and
+an inf in the outputs. A bright star's frames never come near it."""
+
+
 class PyramidWFS:
     """The Keck PyWFS: fast optics, detector binning, photon and read noise, normalised slopes.
 
@@ -317,8 +324,8 @@ class PyramidWFS:
         total = i00 + i01 + i10 + i11
         if self.cfg.slopes_normalisation == "local":
             norm = np.where(total > 0, total, 1.0)
-        else:
-            norm = max(float(np.mean(total)), 1e-30)
+        else:  # a frame with (almost) no light: the expected flux's tenth, never a division by ~0
+            norm = max(float(np.mean(total)), FLUX_FLOOR * self.mean_flux)
         return np.concatenate([sx / norm, sy / norm])
 
     def add_noise(self, counts: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -112,13 +112,15 @@ def _lod_px(args) -> float | None:
                                  "or neither.")
     if args.wavelength is None:
         return None
+    for name, option, value in (("wavelength", "--wavelength", args.wavelength), ("diameter", "--diameter", args.diameter),
+                                ("pxscale_arcsec", "--pxscale", args.pxscale)):
+        if not (np.isfinite(value) and value > 0):
+            raise PipelineInputError(f"{name} ({option}) = {value!r} is invalid: it must be a finite number above 0.")
     return contrast.lambda_over_d_px(args.wavelength, args.diameter, args.pxscale)
 
 
 def _settings(args, psf) -> process.ContrastSettings:
     from . import contrast, process
-    if args.fwhm is not None and not (np.isfinite(args.fwhm) and args.fwhm > 0):
-        raise PipelineInputError(f"fwhm_px (--fwhm) = {args.fwhm!r} is invalid: it must be a finite number > 0.")
     fwhm = args.fwhm if args.fwhm is not None else contrast.measure_fwhm(psf)
     return process.ContrastSettings(
         fwhm_px=fwhm, pxscale_arcsec=args.pxscale, starphot=args.starphot, sigma=args.sigma,

@@ -37,13 +37,40 @@ CAMPAIGN_FILES = (MANIFEST, "summary.csv", "pwfc.log", ".work", ".lock")
 #: the stems of the campaign figures, DIR/STEM.png and DIR/STEM.pdf (``pipelines.campaign``)
 CAMPAIGN_FIGURES = ("contrast_curves", "contrast_gains", "rms_histograms", "rms_timeseries", "psd")
 #: the spelling of the options in the sentences: the command line's, or the Python API's
-CLI = {"out": "--out", "overwrite": "--overwrite", "resume": "--resume"}
-API = {"out": "out", "overwrite": "overwrite=True", "resume": "resume=True"}
+CLI = {"out": "--out", "overwrite": "--overwrite", "resume": "--resume", "workers": "--workers"}
+API = {"out": "out", "overwrite": "overwrite=True", "resume": "resume=True", "workers": "workers"}
 
 
 def campaign_names() -> frozenset[str]:
     """Every name ``pwfc run`` writes in DIR for itself (lower case)."""
     return frozenset(n.lower() for n in CAMPAIGN_FILES) | {f"{s}.{e}" for s in CAMPAIGN_FIGURES for e in ("png", "pdf")}
+
+
+class DamagedManifest:
+    """A manifest of pwfc's that cannot be trusted, and why (a phrase)."""
+
+    def __init__(self, problem: str):
+        self.problem = problem
+
+
+def manifest_problem(data: dict) -> DamagedManifest | None:
+    """What makes a campaign manifest (``pwfc run``'s, with ``datasets``) unusable for
+    ``--resume``: each dataset a table with a string ``status`` and a table ``config``, the
+    stage times a table of numbers; None when it is sound (or not a campaign's)."""
+    if data.get("command") != "run":
+        return None
+    datasets = data.get("datasets", {})
+    if not isinstance(datasets, dict):
+        return DamagedManifest("its 'datasets' is not a table")
+    for name, entry in datasets.items():
+        if not isinstance(entry, dict) or not isinstance(entry.get("status"), str) \
+                or not isinstance(entry.get("config", {}), dict):
+            return DamagedManifest(f"its dataset '{name}' is not a table with a status and a config")
+    stages = data.get("stages_s", {})
+    if not isinstance(stages, dict) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                               for v in stages.values()):
+        return DamagedManifest("its 'stages_s' is not a table of seconds")
+    return None
 
 
 class OutputFolderError(PipelineInputError):
@@ -158,6 +185,9 @@ class OutputFolder(Recorder):
         if not entries:
             return
         manifest = self._read_manifest()
+        if isinstance(manifest, DamagedManifest):
+            raise self.Error(f"'{out / MANIFEST}' is damaged ({manifest.problem}), so pwfc cannot tell the files it "
+                             "wrote from yours: restore it, or choose a new or empty folder.")
         if manifest is None:
             raise self.Error(f"{self._name()} is not empty and holds no pwfc output, so pwfc will not write into it: "
                              "choose a new or empty folder.")
@@ -175,19 +205,28 @@ class OutputFolder(Recorder):
         self.previous = manifest
         self.files = {f for f in (_safe_relative(e) for e in manifest["files"]) if f}
 
-    def _read_manifest(self) -> dict | str | None:
+    def _read_manifest(self) -> dict | str | DamagedManifest | None:
         """The folder's manifest if pwfc wrote it, ``"legacy"`` for a campaign manifest of a
-        pwfc that did not list its files, else None."""
+        pwfc that did not list its files, a :class:`DamagedManifest` for one of pwfc's that is
+        damaged (truncated, or a key of the wrong type), else None (no manifest of pwfc's)."""
+        path = self.root / MANIFEST
         try:
-            data = json.loads((self.root / MANIFEST).read_text())
-        except (OSError, ValueError, UnicodeDecodeError):
+            text = path.read_bytes()
+        except OSError:
             return None
+        try:
+            data = json.loads(text.decode("utf-8"))
+        except (ValueError, UnicodeDecodeError):
+            return DamagedManifest("not valid JSON") if b"pwfc_version" in text else None
         if not isinstance(data, dict) or "pwfc_version" not in data:
             return None
-        if isinstance(data.get("command"), str) and isinstance(data.get("files"), list):
-            return data
-        return "legacy" if "datasets" in data else None
-
+        if "command" not in data and "files" not in data:
+            return "legacy" if "datasets" in data else None
+        if not isinstance(data.get("command"), str):
+            return DamagedManifest("its 'command' is not a string")
+        if not isinstance(data.get("files"), list):
+            return DamagedManifest("its 'files' is not a list")
+        return manifest_problem(data) or data
     def owns_dir(self, rel: str) -> bool:
         """Whether the entry ``rel`` of the folder is a directory that holds files pwfc listed."""
         return any(f.startswith(rel + "/") for f in self.files)

@@ -7,6 +7,7 @@ The CLI (``pwfc contrast``), ``build_report`` and the notebooks all call these f
 """
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -14,13 +15,19 @@ import numpy as np
 from . import adi, contrast, uncertainty
 from .errors import PipelineInputError
 
-# the settings a user gives, with their command-line option: (field, option, kind, lower bound)
-_CHECKS = (("fwhm_px", "--fwhm", float, 0.0), ("pxscale_arcsec", "--pxscale", float, 0.0),
-           ("starphot", "--starphot", float, 0.0), ("sigma", "--sigma", float, 0.0),
-           ("nbranch", "--nbranch", int, 1), ("fc_snr", "--fc-snr", float, 0.0),
-           ("lod_px", "--wavelength/--diameter", float, 0.0), ("outer_lod", "--outer-lod", float, 0.0),
-           ("crop_radius_px", "--crop", int, 1), ("nproc", "--nproc", int, 1),
-           ("fc_iterations", "--fc-iterations", int, 1), ("noise_step_px", "--noise-step", float, 0.0))
+# the settings a user gives, with their command-line option: (field, option, kind, lower bound,
+# upper bound); a float lies in (low, high], an integer in [low, high]. The upper bounds are where
+# the work would exhaust memory or processes, hang, or give inf (choices, docs/SOURCES.md): a
+# FWHM of at most 1 px leaves VIP's apertures without pixels (1e-300 hung), 7 sigma is the most
+# whose Gaussian CDF a float resolves (Phi(8.3) = 1), nproc above the cores forks as many
+# processes (1e18 exhausted the memory), 36 branches at 10 deg are as many as fit apart; lambda/D
+# of 0.5 px or less is below the smallest FWHM.
+_CHECKS = (("fwhm_px", "--fwhm", float, 1.0, 1000.0), ("pxscale_arcsec", "--pxscale", float, 0.0, 10.0),
+           ("starphot", "--starphot", float, 0.0, 1e300), ("sigma", "--sigma", float, 0.0, 7.0),
+           ("nbranch", "--nbranch", int, 1, 36), ("fc_snr", "--fc-snr", float, 0.0, 1e4),
+           ("lod_px", "--wavelength/--diameter", float, 0.5, 1000.0), ("outer_lod", "--outer-lod", float, 0.0, 1000.0),
+           ("crop_radius_px", "--crop", int, 1, 100_000), ("nproc", "--nproc", int, 1, os.cpu_count() or 1),
+           ("fc_iterations", "--fc-iterations", int, 1, 10), ("noise_step_px", "--noise-step", float, 0.0, 1000.0))
 
 #: the separation range (lambda/D) of the mean log-gain, and the gain's headline separation
 GAIN_RANGE_LOD, GAIN_AT_LOD = (3.0, 7.0), 3.0
@@ -65,15 +72,15 @@ class ContrastSettings:
 
     def __post_init__(self):
         """Every number finite and in range, before any work: one sentence naming the setting."""
-        for name, option, kind, low in _CHECKS:
+        for name, option, kind, low, high in _CHECKS:
             value = getattr(self, name)
             if value is None and name in ("lod_px", "crop_radius_px", "noise_step_px"):
                 continue
             ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
-                and np.isfinite(value) and (value >= low if kind is int else value > low) \
+                and np.isfinite(value) and (low <= value <= high if kind is int else low < value <= high) \
                 and (kind is float or float(value).is_integer())
             if not ok:
-                what = f"an integer >= {low}" if kind is int else "a finite number > 0"
+                what = f"an integer from {low} to {high}" if kind is int else f"a number above {low:g} and at most {high:g}"
                 raise PipelineInputError(f"{name} ({option}) = {value!r} is invalid: it must be {what}.")
 
     def crop_radius(self) -> int | None:

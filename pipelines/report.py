@@ -42,10 +42,14 @@ def settings_from_summary(summary: dict, psf: np.ndarray, **overrides) -> proces
         lod = contrast.lambda_over_d_px(summary["wavelength_m"], summary["diameter_m"],
                                         summary["pxscale_arcsec"])
     fwhm = summary.get("fwhm_px") or contrast.measure_fwhm(psf)
-    return process.ContrastSettings(fwhm_px=float(fwhm),
-                                    pxscale_arcsec=float(summary["pxscale_arcsec"]),
-                                    starphot=float(summary["starphot"]),
-                                    lod_px=float(lod) if lod else None, **overrides)
+    try:
+        return process.ContrastSettings(fwhm_px=float(fwhm), pxscale_arcsec=float(summary["pxscale_arcsec"]),
+                                        starphot=float(summary["starphot"]), lod_px=float(lod) if lod else None,
+                                        **overrides)
+    except PipelineInputError as exc:  # a value of summary.json's out of range: name the file
+        if any(f"({option})" in str(exc) for option in ("--nbranch", "--nproc")):  # the user's, not the file's
+            raise
+        raise PipelineInputError(f"summary.json: {exc}") from None
 
 
 def build_report(directory: str | Path, out: str | Path | None = None, *, overwrite: bool = False,

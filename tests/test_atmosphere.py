@@ -185,13 +185,15 @@ def test_frozen_fraction_is_measured_back_from_the_phase():
     Schoeck & Spillar (2000) and Poyneer et al. (2009) find frozen flow: the peak of the
     spatio-temporal cross-correlation of the (band-passed, 0.15-0.8 cycles/m) phase at the wind
     shift, relative to its zero-lag value, and calibrated on pure frozen flow (f = 1) measured
-    the same way, matches the configured value within 0.05."""
+    the same way, matches the configured value within 0.05 when the rest boils in place ("slow";
+    under the default "translating" the rest moves too, and the peak holds more)."""
     n, dx = 192, 10.95 / 80
     shift_px = 40
     dt = shift_px * dx / 10.0  # 10 m/s along +x: 40 px
     measured = {}
     for f in (1.0, 0.3, 0.7):
-        cfg = AtmosphereConfig(profile="single", wind_speed_mps=10.0, wind_direction_deg=0.0, frozen_fraction=f)
+        cfg = AtmosphereConfig(profile="single", wind_speed_mps=10.0, wind_direction_deg=0.0, frozen_fraction=f,
+                               evolution="slow")
         atm = Atmosphere(cfg, n, n * dx, np.random.default_rng(5), control_limit_per_m=0.5 / 0.56)
         num, den = 0.0, 0.0
         for t in np.arange(0.0, 120.0, 4.0):
@@ -244,7 +246,7 @@ def test_slow_evolution_boils_on_the_eddy_time_scale():
     not follow the winds, which the frozen share carries."""
     cutoff = 0.5 / 0.56
     for scale in (1.0, 3.0):
-        cfg = AtmosphereConfig(frozen_fraction=0.3, boiling_time_s=0.7, wind_speed_scale=scale)
+        cfg = AtmosphereConfig(frozen_fraction=0.3, evolution="slow", boiling_time_s=0.7, wind_speed_scale=scale)
         ev = Atmosphere(cfg, 32, 10.95, np.random.default_rng(1), control_limit_per_m=cutoff).evolving
         kr = np.hypot(ev.ky, ev.kx)
         assert ev.tau_s.shape == (1, kr.size)

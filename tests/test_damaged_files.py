@@ -55,6 +55,8 @@ DAMAGE = {  # case: (damage, the file named, a phrase of the sentence)
     "frame counts of the wrong type": (_json("n_frames", {"integrator": "ten"}), "summary.json", "n_frames"),
     "a PSF off centre": (_psf_off_centre, "psf.fits", "centre"),
     "an empty cube": (_empty_cube, "cube.fits", "no data"),
+    "a FWHM too small to fit": (_json("fwhm_px", 1e-300), "summary.json", "fwhm_px"),
+    "a lambda/D that overflows": (_json("lambda_over_d_px", 1e300), "summary.json", "lod_px"),
 }
 
 

@@ -251,6 +251,41 @@ def test_a_dataset_folder_pwfc_did_not_write_is_refused_before_the_run(campaign,
         assert snapshot(out) == before
 
 
+def _damage_manifest(change):
+    def damage(out: Path):
+        data = json.loads((out / MANIFEST).read_text())
+        change(data)
+        (out / MANIFEST).write_text(json.dumps(data))
+    return damage
+
+
+MANIFEST_DAMAGE = {  # case: (damage, a phrase of the sentence)
+    "truncated": (lambda out: (out / MANIFEST).write_bytes((out / MANIFEST).read_bytes()[:300]), "not valid JSON"),
+    "files not a list": (_damage_manifest(lambda d: d.update(files="a/x.fits")), "'files'"),
+    "command not a string": (_damage_manifest(lambda d: d.update(command=3)), "'command'"),
+    "datasets a list": (_damage_manifest(lambda d: d.update(datasets=["a"])), "'datasets'"),
+    "a dataset not a table": (_damage_manifest(lambda d: d["datasets"].update(a="complete")), "dataset 'a'"),
+    "a status not a string": (_damage_manifest(lambda d: d["datasets"]["a"].update(status=1)), "dataset 'a'"),
+    "stage times not numbers": (_damage_manifest(lambda d: d.update(stages_s={"datasets": "long"})), "'stages_s'"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(MANIFEST_DAMAGE))
+def test_resume_reads_a_damaged_manifest_as_one_sentence_and_changes_nothing(case, campaign, configs, tmp_path,
+                                                                              capsys):
+    """--resume and --overwrite trust the manifest to tell pwfc's files from the user's: a damaged
+    one is refused, naming it (before: a dataset entry that was a string was a traceback)."""
+    out = copy(campaign, tmp_path)
+    damage, phrase = MANIFEST_DAMAGE[case]
+    damage(out)
+    before = snapshot(out)
+    for flag in ("--resume", "--overwrite"):
+        assert main(["run", str(configs["campaign"]), "--out", str(out), flag]) == 2
+        err = one_error(capsys)
+        assert f"'{out / MANIFEST}' is damaged" in err and phrase in err, err
+        assert snapshot(out) == before
+
+
 def test_resume_replaces_a_rerun_dataset_s_files_and_the_older_figures_only(campaign, configs, tmp_path):
     """A dataset the manifest does not mark complete is run again: its older files go (one it
     no longer writes too), as do the older tables and figures; a file of the user's in the

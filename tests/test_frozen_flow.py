@@ -30,6 +30,7 @@ def found(cfg: AtmosphereConfig, **kw):
 
 
 ONE_LAYER = AtmosphereConfig(profile="single", wind_speed_mps=20.0, wind_direction_deg=30.0, frozen_fraction=1.0)
+SLOW_SKY = AtmosphereConfig(wind_speed_scale=2.0, frozen_fraction=0.3, evolution="slow")
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +53,7 @@ def test_narrow_peak_counting_leaves_false_layers_along_the_wind(monkeypatch):
     """The reason for APERTURE_SPREAD: counted and cleared over 1.5 / width, the tails of the
     partly frozen layer's peaks are found again as a layer along the same wind (measured: a second
     at 24 m/s, 34 deg, 0.02 of the power); at 2.5 they are not."""
-    sky = sampled_sky(ONE_LAYER.model_copy(update={"frozen_fraction": 0.3}))
+    sky = sampled_sky(ONE_LAYER.model_copy(update={"frozen_fraction": 0.3, "evolution": "slow"}))
     assert len(find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers) == 1
     monkeypatch.setattr(frozen_flow, "APERTURE_SPREAD", 1.5)
     assert len(find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers) > 1
@@ -63,7 +64,7 @@ def test_the_threshold_allows_for_the_overlap_of_segments(monkeypatch):
     than the excess's, and slow evolution in place with no frozen flow shows a false layer
     (measured: 4.4 m/s, score 4.82 against 4.79; with the overlap allowed for, the threshold is
     5.5)."""
-    sky = sampled_sky(AtmosphereConfig(frozen_fraction=0.0))
+    sky = sampled_sky(AtmosphereConfig(frozen_fraction=0.0, evolution="slow"))
     assert find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers == []
     monkeypatch.setattr(frozen_flow, "OVERLAP_CORRELATION", 0.0)
     assert len(find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers) == 1
@@ -72,7 +73,7 @@ def test_the_threshold_allows_for_the_overlap_of_segments(monkeypatch):
 def test_a_partly_frozen_layer_shows_its_share(frozen_layer):
     """Frozen share 0.3 under slow evolution in place: the layer's peak holds 0.3 of what it holds
     on pure frozen flow, within 20 % (measured 0.31 against 0.85 x 0.3 = 0.26)."""
-    part = found(ONE_LAYER.model_copy(update={"frozen_fraction": 0.3}))
+    part = found(ONE_LAYER.model_copy(update={"frozen_fraction": 0.3, "evolution": "slow"}))
     assert part.layers and part.layers[0]["speed_mps"] == pytest.approx(20.0, abs=1.0)
     assert part.layers[0]["power_fraction"] == pytest.approx(0.3 * frozen_layer.share, rel=0.25)
 
@@ -81,15 +82,15 @@ def test_no_frozen_flow_no_layer():
     """Evolution in place, fast (0.1 s at the cutoff) or on the default time scale, is even in f:
     no layer, share 0."""
     for boiling_s in (0.1, 1.0):
-        result = found(AtmosphereConfig(frozen_fraction=0.0, boiling_time_s=boiling_s))
+        result = found(AtmosphereConfig(frozen_fraction=0.0, evolution="slow", boiling_time_s=boiling_s))
         assert result.layers == [] and result.share == 0.0
 
 
 def test_local_background_cannot_see_frozen_flow_under_slow_evolution(monkeypatch):
     """The reason for the mirror background: a local one (the mean of the bins 4-12 either side)
     holds the 0-Hz power of the slow evolution in every mode whose peak lies within 12 bins of
-    0 Hz, and the default sky's layers no longer stand out (measured: share 0.03 against 0.17)."""
-    sky = sampled_sky(AtmosphereConfig(wind_speed_scale=2.0))
+    0 Hz, and the slow sky's layers no longer stand out (measured: share 0.03 against 0.17)."""
+    sky = sampled_sky(SLOW_SKY)
     mirror = find_frozen_flow(sky, actuators()[1], N, PITCH, RATE)
 
     def local_excess(psd):  # (segments, bins, modes) or (bins, modes)
@@ -104,16 +105,32 @@ def test_local_background_cannot_see_frozen_flow_under_slow_evolution(monkeypatc
     assert local.share < 0.5 * mirror.share
 
 
-def test_the_default_sky_shows_its_strongest_layers():
-    """KAON 303, winds doubled, frozen share 0.3 over seven layers in golden-angle directions: the
-    ground layer (13.4 m/s, 0 deg) and the second (27.8 m/s, 137.5 deg) are found; the share found,
-    0.17-0.20 on three seeds, is below the 0.3 configured by the unresolved modes and the layers
-    too weak for 10 s of telemetry (0.3 x Cn2 = 0.03-0.01 each at 58 m/s)."""
-    result = found(AtmosphereConfig(wind_speed_scale=2.0))
+def strongest_layers_found(result) -> bool:
+    """Whether KAON 303's ground layer (13.4 m/s at 0 deg, winds doubled) and its second
+    (27.8 m/s at 137.5 deg) are among the layers found, within 1.5 m/s and 4 deg."""
     winds = [(layer["speed_mps"], layer["direction_deg"]) for layer in result.layers]
-    for speed, direction in ((13.4, 0.0), (27.8, 137.5)):
-        assert any(abs(s - speed) < 1.5 and min(abs(d - direction), 360 - abs(d - direction)) < 4
-                   for s, d in winds), winds
+    return all(any(abs(s - speed) < 1.5 and min(abs(d - direction), 360 - abs(d - direction)) < 4
+                   for s, d in winds) for speed, direction in ((13.4, 0.0), (27.8, 137.5)))
+
+
+def test_the_default_sky_shows_its_strongest_layers():
+    """The default sky (KAON 303, winds doubled, every layer translating and boiling over 1 s at
+    the DM cutoff, golden-angle directions): the two strongest layers are found, and the share
+    (measured 0.44) lies between the slow sky's (below) and pure frozen flow's 0.85: all of it
+    moves, but what boils within a 2 s segment leaves the peak, and the layers too weak for 10 s of
+    telemetry are not counted. Through the loop's POL the same sky measures 0.21 (docs/SCIENCE.md)."""
+    result = found(AtmosphereConfig(wind_speed_scale=2.0))
+    assert strongest_layers_found(result), result.layers
+    assert 0.3 < result.share < 0.6
+
+
+def test_the_slow_sky_shows_its_strongest_layers():
+    """The slow sky of earlier versions (frozen share 0.3, the rest boiling in place): the two
+    strongest layers are found; the share found, 0.17-0.20 on three seeds, is below the 0.3
+    configured by the unresolved modes and the layers too weak for 10 s of telemetry (0.3 x Cn2 =
+    0.03-0.01 each at 58 m/s)."""
+    result = found(SLOW_SKY)
+    assert strongest_layers_found(result), result.layers
     assert 0.1 < result.share < 0.3
 
 

@@ -43,8 +43,11 @@ def test_bound_at_its_limits():
     frozen = AtmosphereConfig(wind_speed_scale=2.0, frozen_fraction=1.0)
     assert np.all(np.isinf(perfect_predictor_bound(frozen, D_M, CUTOFF, 0.002, seps)))
     # a sky that does not move over the lag: holding is perfect
-    still = AtmosphereConfig(frozen_fraction=0.0, boiling_time_s=1e4)
+    still = AtmosphereConfig(frozen_fraction=0.0, evolution="slow", boiling_time_s=1e4)
     np.testing.assert_allclose(perfect_predictor_bound(still, D_M, CUTOFF, 0.002, seps), 1.0, atol=1e-5)
+    # translating layers that hardly boil: nearly pure frozen flow, nearly no limit
+    moving = AtmosphereConfig(wind_speed_scale=2.0, frozen_fraction=0.0, boiling_time_s=1e4)
+    assert np.all(perfect_predictor_bound(moving, D_M, CUTOFF, 0.002, seps) > 20)
     assert np.isnan(perfect_predictor_bound(frozen, D_M, CUTOFF, 0.002, [12.0])[0])  # beyond the DM
 
 
@@ -52,9 +55,10 @@ def test_the_wind_matched_sky_caps_prediction_and_the_slow_sky_does_not():
     """Issue 18's computation on the quickstart's sky (KAON 303 winds doubled, f = 0.3): the
     wind-matched AR(1) lets a perfect predictor cut the temporal error RMS by only 1.20 at
     3 lambda/D; the slow sky by more, and more the slower it boils."""
-    old = AtmosphereConfig(wind_speed_scale=2.0, evolution="wind_matched_ar1")
+    old = AtmosphereConfig(wind_speed_scale=2.0, frozen_fraction=0.3, evolution="wind_matched_ar1")
     assert perfect_predictor_bound(old, D_M, CUTOFF, 0.0017, [3])[0] == pytest.approx(1.20, abs=0.03)
-    bounds = [perfect_predictor_bound(AtmosphereConfig(wind_speed_scale=2.0, boiling_time_s=t), D_M, CUTOFF,
+    bounds = [perfect_predictor_bound(AtmosphereConfig(wind_speed_scale=2.0, frozen_fraction=0.3, evolution="slow",
+                                                       boiling_time_s=t), D_M, CUTOFF,
                                       0.002, [3])[0] for t in (0.03, 0.3, 3.0)]
     assert bounds[0] < 1.1 < bounds[1] < bounds[2]
 

@@ -240,3 +240,17 @@ def test_detector_image_is_the_binned_intensity(rng):
     keep = wfs.optics.keep
     expected = _bin(full[np.ix_(keep, keep)], 2)
     np.testing.assert_allclose(wfs.detector_image(opd), expected, rtol=1e-4, atol=1e-6 * expected.max())
+
+
+def test_a_frame_without_light_gives_finite_slopes(rng):
+    """A guide star so faint that a frame's total is read noise about 0 (issue 20): the global
+    normalisation divides by a tenth of the expected flux at least, so the slopes stay of the
+    order of the noise over that flux instead of 1e30 (before: max(total, 1e-30))."""
+    grid = hcipy.make_pupil_grid(32, D)
+    wfs = PyramidWFS(WFSConfig(pixels_across_pupil=16, guide_star_mag_h=20.0, read_noise_e=0.5), grid,
+                     np.asarray(keck_aperture(grid)))
+    dark = rng.normal(0.0, 0.5, (4, wfs.num_valid))
+    dark -= dark.sum(axis=0).mean() / 4  # a total of exactly 0
+    slopes = wfs._slopes(dark)
+    assert np.all(np.isfinite(slopes))
+    assert np.abs(slopes).max() < 10 * 0.5 * 4 / (0.1 * wfs.mean_flux)

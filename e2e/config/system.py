@@ -79,17 +79,23 @@ class AtmosphereConfig(Section):
         "direction the layers move to (deg, counter-clockwise from +x); one value for all layers or "
         "one per layer. Default: KAON 303 tabulates none, so its layers take the golden-angle sequence "
         "0, 137.5, 275, 52.5, 190, 327.5, 105 (our choice: no preferred direction); the single layer 0"))
-    frozen_fraction: float = Field(0.3, ge=0, le=1, description=(
-        "share of the controllable phase power (the DM's Fourier square) that moves as frozen flow with "
-        "each layer's wind; the rest evolves in place as `evolution` says. 0.3: Poyneer, van Dam & Veran "
-        "2009 measured 20-40 % on Keck and Altair telemetry. 1 = pure frozen flow (turbulence played on a DM)"))
-    evolution: Literal["slow", "translating", "wind_matched_ar1"] = Field("slow", description=(
-        "how the share that is not frozen flow evolves, each Fourier mode an AR(1) in place: 'slow', on "
-        "the time scale of turbulent eddies, tau_k = boiling_time_s (|k| / k_cutoff)^(-2/3); "
-        "'wind_matched_ar1' (earlier versions), decorrelating over tau0 as fast as the wind would move it, "
-        "a sky no predictor can predict beyond the frozen share; 'translating': the same slow boiling, each layer's share moving with its wind as it boils (Srinath et al. 2015: every Fourier mode c_k(t + dt) = a_k exp(-2 pi i k.v dt) c_k(t) + noise), so every layer translates and only boiling is unpredictable"))
+    frozen_fraction: float = Field(0.0, ge=0, le=1, description=(
+        "share of the controllable phase power (the DM's Fourier square) that moves as pure frozen flow "
+        "with each layer's wind, never changing; the rest evolves as `evolution` says. Default 0: with "
+        "the default 'translating' evolution every layer already moves with its wind, and its slow "
+        "boiling leaves 0.21 of the power in the wind peaks as Poyneer, van Dam & Veran 2009 measure it "
+        "(they find 20-40 % on Keck and Altair telemetry; docs/SCIENCE.md). 1 = pure frozen flow "
+        "(turbulence played on a DM)"))
+    evolution: Literal["translating", "slow", "wind_matched_ar1"] = Field("translating", description=(
+        "how the share that is not pure frozen flow evolves, each Fourier mode an AR(1): 'translating' "
+        "(default), each layer's share moving with its wind while it boils on the time scale of turbulent "
+        "eddies, tau_k = boiling_time_s (|k| / k_cutoff)^(-2/3) (Srinath et al. 2015: every Fourier mode "
+        "c_k(t + dt) = a_k exp(-2 pi i k.v dt) c_k(t) + noise), so every layer translates and only the "
+        "boiling is unpredictable; 'slow' (the default of earlier versions), the same boiling in place, "
+        "not moving; 'wind_matched_ar1' (older versions), in place and decorrelating over tau0 as fast "
+        "as the wind would move it, a sky no predictor can predict beyond the frozen share"))
     boiling_time_s: float = Field(1.0, gt=0, le=1e4, description=(
-        "decorrelation time of the 'slow' evolution at the DM's cutoff frequency (s), longer at larger "
+        "decorrelation time of the 'translating' and 'slow' evolution at the DM's cutoff frequency (s), longer at larger "
         "scales (k^(-2/3)). Choice: frozen flow is accurate over 1-10 ms (Schoeck & Spillar 2000) and wind "
         "peaks persist over 10 s (Poyneer et al. 2009); 1 s lies between, configs/sky_sensitivity.toml "
         "sweeps 0.03-3 s"))
