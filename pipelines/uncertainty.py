@@ -14,7 +14,11 @@ n aperture sums) and the two ADI throughputs T. We work with ln G.
   (2 (n - 1)) with the cross-correlation R_ip. So var(ln s_int - ln s_pred) = (S_ii + S_pp -
   2 S_ip) / (2 (n - 1)). The R are measured on the two final frames themselves (their maps of
   aperture sums, each divided by its radial profile of standard deviation), so nothing is
-  assumed about the speckles. Samples at radial distance d covary by the same formula at d.
+  assumed about the speckles, and locally, in an annulus of +-1.5 FWHM about each separation
+  (the halves share static speckles inside and less further out); each R^2 is the product of
+  the estimates from the two halves of the annulus, since the square of one estimate is biased
+  up by its noise. Samples at radial distance d
+  covary by the same formula at d.
 * **Throughput.** Each branch of fake companions measures T independently, and puts its
   companions at the same positions in both halves: var(ln T_int - ln T_pred) =
   var_branches(ln T_int,b - ln T_pred,b) / n_branch (ddof 1) at each throughput sample,
@@ -94,6 +98,9 @@ class Estimate:
 
 #: correlations are measured out to this many FWHM (beyond, the speckles are independent)
 CORRELATION_FWHM = 3.0
+#: and over annuli of this half-width (FWHM) about each separation (issue 19: local, not one
+#: value over the whole curve; 1.5 FWHM holds enough apertures for R at 3 lambda/D)
+LOCAL_FWHM = 1.5
 
 
 def aperture_sum_map(frame: np.ndarray, fwhm_px: float) -> np.ndarray:
@@ -124,12 +131,24 @@ def _standardised(frame: np.ndarray, fwhm_px: float, r_min: float, r_max: float)
 
 
 def correlations(frame_a: np.ndarray, frame_b: np.ndarray, fwhm_px: float, r_min: float,
-                 r_max: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 r_max: float, split: bool = False):
     """R_aa(d), R_bb(d), R_ab(d) for d = 0, 1, ... px: the correlation of the two frames'
     standardised aperture-sum maps at a shift of d (isotropic average, 1-px bins) over the
-    annulus [r_min, r_max] px, out to :data:`CORRELATION_FWHM` FWHM."""
+    annulus [r_min, r_max] px, out to :data:`CORRELATION_FWHM` FWHM. With ``split``, one such
+    triple from each half of the annulus (rows above and below the star): their noises are
+    independent, so the product of the two estimates of R is an unbiased estimate of R^2, where
+    the square of one is biased up by its estimation noise (by ~1 / the speckles in the annulus:
+    a narrow annulus gave intervals 20 % too wide, issue 19)."""
     za, mask = _standardised(frame_a, fwhm_px, r_min, r_max)
     zb, _ = _standardised(frame_b, fwhm_px, r_min, r_max)
+    if not split:
+        return _correlation_profiles(za, zb, mask, fwhm_px)
+    rows = np.arange(za.shape[0])[:, None] - za.shape[0] // 2
+    return tuple(_correlation_profiles(za * m, zb * m, m, fwhm_px) for m in (mask * (rows >= 0), mask * (rows < 0)))
+
+
+def _correlation_profiles(za: np.ndarray, zb: np.ndarray, mask: np.ndarray, fwhm_px: float):
+    """R_aa, R_bb, R_ab (d = 0, 1, ... px) of two standardised maps over ``mask``."""
     n = za.shape[0]
     fa, fb, fm = (np.fft.rfft2(x, s=(2 * n, 2 * n)) for x in (za, zb, mask))
     counts = np.fft.irfft2(fm * np.conj(fm), s=(2 * n, 2 * n))
@@ -147,23 +166,39 @@ def correlations(frame_a: np.ndarray, frame_b: np.ndarray, fwhm_px: float, r_min
     return tuple(out)
 
 
-def _s(corr: np.ndarray, d: float, spacing: float, n_ap: int, auto: bool) -> float:
+def _s(corr: np.ndarray, d: float, spacing: float, n_ap: int, auto: bool, corr2: np.ndarray | None = None) -> float:
     """S(d) = sum_j R(sqrt(d^2 + (j a)^2))^2 over the ring's apertures (R = 0 beyond the
-    measured range; R(0) = 1 for an autocorrelation)."""
+    measured range; R(0) = 1 for an autocorrelation); with ``corr2``, a second, independent
+    estimate of R, the sum of the products R R2 instead (unbiased)."""
     j = np.arange(-(n_ap // 2), n_ap - n_ap // 2)
     dist = np.hypot(d, j * spacing)
     r = np.interp(dist, np.arange(len(corr)), corr, right=0.0)
+    r2 = r if corr2 is None else np.interp(dist, np.arange(len(corr2)), corr2, right=0.0)
     if auto:
         r[dist == 0] = 1.0
-    return float(np.sum(r ** 2))
+        r2[dist == 0] = 1.0
+    return float(np.sum(r * r2))
+
+
+def local_correlations(curve_int, curve_pred) -> tuple[np.ndarray, list]:
+    """The correlations (:func:`correlations`) measured locally: in annuli of +-:data:`LOCAL_FWHM`
+    FWHM about centres one FWHM apart over the curve's separations; returns the centres (px) and
+    two independent (R_aa, R_bb, R_ab) per centre (:func:`correlations` with ``split``). How much
+    the halves share varies with the separation (static speckles inside, the turbulence's own
+    further out), so one value over the whole curve misstates both ends."""
+    sep = np.asarray(curve_int.sep_px, dtype=float)
+    fwhm = curve_int.fwhm_px
+    centres = np.arange(sep.min(), sep.max() + fwhm, fwhm)
+    return centres, [correlations(curve_int.final_frame, curve_pred.final_frame, fwhm,
+                                  max(c - LOCAL_FWHM * fwhm, 0), c + LOCAL_FWHM * fwhm, split=True) for c in centres]
 
 
 def noise_covariance(curve_int, curve_pred) -> np.ndarray:
-    """Covariance matrix of ln s_int - ln s_pred between the noise samples (module docstring)."""
+    """Covariance matrix of ln s_int - ln s_pred between the noise samples (module docstring),
+    the correlations of the annulus centred nearest to the samples' mean separation."""
     sep = np.asarray(curve_int.sep_px, dtype=float)
     fwhm = curve_int.fwhm_px
-    r_aa, r_bb, r_ab = correlations(curve_int.final_frame, curve_pred.final_frame, fwhm,
-                                    max(sep.min() - fwhm / 2, 0), sep.max() + fwhm / 2)
+    centres, local = local_correlations(curve_int, curve_pred)
     n_ap = np.array([min(len(a), len(b)) for a, b in zip(curve_int.ring_sums, curve_pred.ring_sums)])
     spacing = 2 * np.pi * sep / np.maximum(n_ap, 1)
     m = len(sep)
@@ -175,7 +210,8 @@ def noise_covariance(curve_int, curve_pred) -> np.ndarray:
                 continue
             n_kl, a = 0.5 * (n_ap[k] + n_ap[l]), 0.5 * (spacing[k] + spacing[l])
             n_j = int(round(n_kl))
-            s = (_s(r_aa, d, a, n_j, True) + _s(r_bb, d, a, n_j, True) - 2 * _s(r_ab, d, a, n_j, False))
+            (aa, bb, ab), (aa2, bb2, ab2) = local[int(np.argmin(np.abs(centres - 0.5 * (sep[k] + sep[l]))))]
+            s = (_s(aa, d, a, n_j, True, aa2) + _s(bb, d, a, n_j, True, bb2) - 2 * _s(ab, d, a, n_j, False, ab2))
             cov[k, l] = cov[l, k] = max(s, 0.0) * log_std_variance(n_kl) if n_kl > 2 else np.nan
     return cov
 

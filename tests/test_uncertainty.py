@@ -166,3 +166,32 @@ def test_the_throughput_term_uses_the_halves_branch_wise_differences():
     assert np.all(paired < 0.3 * (throughput_log_variance(a) + throughput_log_variance(b)))
     b.throughput_branches = b.throughput_branches[:6]
     assert paired_throughput_log_variance(a, b) is None
+
+
+def test_the_halves_correlation_is_measured_locally(monkeypatch):
+    """Halves that share every speckle inside 4 FWHM and none beyond (static speckles inside, the
+    turbulence's own outside): the variance of ln G is ~0 at 2.5 FWHM and that of independent
+    halves at 7 FWHM, as the local correlations (+-1.5 FWHM) find. One correlation over the whole
+    curve (the earlier estimate) misstates both ends."""
+    rng = np.random.default_rng(5)
+    inner = np.clip((4.5 * FWHM - _r) / FWHM, 0.0, 1.0)  # 1 inside 3.5 FWHM, 0 beyond 4.5
+
+    def ratios():
+        out = []
+        for _ in range(6):
+            common, a_own, b_own = speckles(rng), speckles(rng), speckles(rng)
+            a = TRUE_GAIN * (inner * common + (1 - inner) * a_own)
+            b = inner * common + (1 - inner) * b_own
+            ci, cp = curve_of(a, rng), curve_of(b, rng)
+            shared = np.diag(uncertainty.noise_covariance(ci, cp))
+            ind = np.diag(uncertainty.noise_covariance(ci, curve_of(speckles(rng), rng)))
+            sep = ci.sep_px / FWHM
+            at = [int(np.argmin(np.abs(sep - x))) for x in (2.5, 7.0)]
+            out.append(shared[at] / ind[at])
+        return np.mean(out, axis=0)
+
+    at_inner, at_outer = ratios()
+    assert at_inner < 0.25 and 0.7 < at_outer < 1.3, (at_inner, at_outer)
+    monkeypatch.setattr(uncertainty, "LOCAL_FWHM", 100.0)  # one annulus over the whole curve
+    at_inner, at_outer = ratios()
+    assert at_inner > 0.25 or at_outer < 0.7, (at_inner, at_outer)
