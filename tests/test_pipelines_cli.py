@@ -87,7 +87,7 @@ def test_contrast_pair_writes_the_gain(files, tmp_path):
     ({"--fwhm": 0.0, "--wavelength": 3.8e-6, "--diameter": 10.95}, "fwhm_px (--fwhm) = 0.0 is invalid"),
     ({"--fwhm": "nan"}, "fwhm_px (--fwhm) = nan is invalid"),
     ({"--outer-lod": "nan", "--wavelength": 3.8e-6, "--diameter": 10.95}, "outer_lod (--outer-lod) = nan"),
-    ({"--wavelength": 0.0, "--diameter": 10.95}, "wavelength must be a positive number"),
+    ({"--wavelength": 0.0, "--diameter": 10.95}, "wavelength (--wavelength) = 0.0 is invalid"),
     ({"--sigma": -1.0}, "sigma (--sigma) = -1.0 is invalid"),
     ({"--nbranch": 0}, "nbranch (--nbranch) = 0 is invalid"),
     ({"--fc-snr": "nan"}, "fc_snr (--fc-snr) = nan is invalid"),

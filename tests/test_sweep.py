@@ -25,7 +25,7 @@ def test_a_sweep_expands_one_setting_at_a_time_on_common_seeds(tmp_path):
     assert names == ["sky-frozen_fraction-0.1", "sky-frozen_fraction-0.5", "sky-frozen_fraction-1",
                      "sky-boiling_time_s-0.03", "sky-boiling_time_s-3"]
     atm = [d.config.atmosphere for d in camp.datasets]
-    assert [a.frozen_fraction for a in atm] == [0.1, 0.5, 1.0, 0.3, 0.3]  # the others at the dataset's values
+    assert [a.frozen_fraction for a in atm] == [0.1, 0.5, 1.0, 0.0, 0.0]  # the others at the dataset's (default) values
     assert [a.boiling_time_s for a in atm] == [1.0, 1.0, 1.0, 0.03, 3.0]
     assert all(a.wind_speed_scale == 2.0 for a in atm)  # the dataset's own settings are kept
     assert [d.sweep for d in camp.datasets] == [("atmosphere.frozen_fraction", 0.1), ("atmosphere.frozen_fraction", 0.5),

@@ -98,7 +98,7 @@ class AtmosphereConfig(Section):
         "decorrelation time of the 'translating' and 'slow' evolution at the DM's cutoff frequency (s), longer at larger "
         "scales (k^(-2/3)). Choice: frozen flow is accurate over 1-10 ms (Schoeck & Spillar 2000) and wind "
         "peaks persist over 10 s (Poyneer et al. 2009); 1 s lies between, configs/sky_sensitivity.toml "
-        "sweeps 0.03-3 s"))
+        "sweeps 0.1-3 s"))
     remove_ptt: bool = Field(False, description=(
         "remove piston, tip and tilt from the turbulence (the paper's July 27 daytime test)"))
 
