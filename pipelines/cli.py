@@ -112,8 +112,8 @@ def _lod_px(args) -> float | None:
                                  "or neither.")
     if args.wavelength is None:
         return None
-    for name, option, value in (("wavelength", "--wavelength", args.wavelength), ("diameter", "--diameter", args.diameter),
-                                ("pxscale_arcsec", "--pxscale", args.pxscale)):
+    for name, option, value in (("wavelength", "--wavelength", args.wavelength),
+                                ("diameter", "--diameter", args.diameter), ("pxscale_arcsec", "--pxscale", args.pxscale)):
         if not (np.isfinite(value) and value > 0):
             raise PipelineInputError(f"{name} ({option}) = {value!r} is invalid: it must be a finite number above 0.")
     return contrast.lambda_over_d_px(args.wavelength, args.diameter, args.pxscale)

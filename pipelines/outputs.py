@@ -227,6 +227,7 @@ class OutputFolder(Recorder):
         if not isinstance(data.get("files"), list):
             return DamagedManifest("its 'files' is not a list")
         return manifest_problem(data) or data
+
     def owns_dir(self, rel: str) -> bool:
         """Whether the entry ``rel`` of the folder is a directory that holds files pwfc listed."""
         return any(f.startswith(rel + "/") for f in self.files)

@@ -80,8 +80,11 @@ class ContrastSettings:
                 and np.isfinite(value) and (low <= value <= high if kind is int else low < value <= high) \
                 and (kind is float or float(value).is_integer())
             if not ok:
-                what = f"an integer from {low} to {high}" if kind is int else f"a number above {low:g} and at most {high:g}"
-                raise PipelineInputError(f"{name} ({option}) = {value!r} is invalid: it must be {what}.")
+                what = (f"an integer from {low} to {high}" if kind is int
+                        else f"a number above {low:g} and at most {high:g}")
+                error = PipelineInputError(f"{name} ({option}) = {value!r} is invalid: it must be {what}.")
+                error.setting = name  # which setting, for a caller that knows where each came from
+                raise error
 
     def crop_radius(self) -> int | None:
         """Crop radius (px) around the star, or None for the whole frame."""

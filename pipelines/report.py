@@ -47,7 +47,7 @@ def settings_from_summary(summary: dict, psf: np.ndarray, **overrides) -> proces
                                         starphot=float(summary["starphot"]), lod_px=float(lod) if lod else None,
                                         **overrides)
     except PipelineInputError as exc:  # a value of summary.json's out of range: name the file
-        if any(f"({option})" in str(exc) for option in ("--nbranch", "--nproc")):  # the user's, not the file's
+        if getattr(exc, "setting", None) in overrides:  # the user's option, not the file's
             raise
         raise PipelineInputError(f"summary.json: {exc}") from None
 

@@ -17,8 +17,7 @@ n aperture sums) and the two ADI throughputs T. We work with ln G.
   assumed about the speckles, and locally, in an annulus of +-1.5 FWHM about each separation
   (the halves share static speckles inside and less further out); each R^2 is the product of
   the estimates from the two halves of the annulus, since the square of one estimate is biased
-  up by its noise. Samples at radial distance d
-  covary by the same formula at d.
+  up by its noise. Samples at radial distance d covary by the same formula at d.
 * **Throughput.** Each branch of fake companions measures T independently, and puts its
   companions at the same positions in both halves: var(ln T_int - ln T_pred) =
   var_branches(ln T_int,b - ln T_pred,b) / n_branch (ddof 1) at each throughput sample,
@@ -113,13 +112,17 @@ def aperture_sum_map(frame: np.ndarray, fwhm_px: float) -> np.ndarray:
     return fftconvolve(np.nan_to_num(np.asarray(frame, dtype=float)), disk, mode="same")
 
 
+def _rings(n: int) -> np.ndarray:
+    """Each pixel's 1-px ring (its distance from the star at (n/2, n/2), rounded)."""
+    yy, xx = np.mgrid[:n, :n] - n // 2
+    return np.rint(np.hypot(yy, xx)).astype(int)
+
+
 def _standardised(frame: np.ndarray, fwhm_px: float, r_min: float, r_max: float):
     """Aperture-sum map minus its ring mean, over its ring std (1-px rings), 0 outside
     [r_min, r_max]; and the mask."""
     amap = aperture_sum_map(frame, fwhm_px)
-    n = frame.shape[0]
-    yy, xx = np.mgrid[:n, :n] - n // 2
-    ring = np.rint(np.hypot(yy, xx)).astype(int)
+    ring = _rings(frame.shape[0])
     mask = (ring >= r_min) & (ring <= r_max)
     z = np.zeros_like(amap)
     for r in np.unique(ring[mask]):
@@ -130,25 +133,10 @@ def _standardised(frame: np.ndarray, fwhm_px: float, r_min: float, r_max: float)
     return np.where(mask, z, 0.0), mask.astype(float)
 
 
-def correlations(frame_a: np.ndarray, frame_b: np.ndarray, fwhm_px: float, r_min: float,
-                 r_max: float, split: bool = False):
-    """R_aa(d), R_bb(d), R_ab(d) for d = 0, 1, ... px: the correlation of the two frames'
-    standardised aperture-sum maps at a shift of d (isotropic average, 1-px bins) over the
-    annulus [r_min, r_max] px, out to :data:`CORRELATION_FWHM` FWHM. With ``split``, one such
-    triple from each half of the annulus (rows above and below the star): their noises are
-    independent, so the product of the two estimates of R is an unbiased estimate of R^2, where
-    the square of one is biased up by its estimation noise (by ~1 / the speckles in the annulus:
-    a narrow annulus gave intervals 20 % too wide, issue 19)."""
-    za, mask = _standardised(frame_a, fwhm_px, r_min, r_max)
-    zb, _ = _standardised(frame_b, fwhm_px, r_min, r_max)
-    if not split:
-        return _correlation_profiles(za, zb, mask, fwhm_px)
-    rows = np.arange(za.shape[0])[:, None] - za.shape[0] // 2
-    return tuple(_correlation_profiles(za * m, zb * m, m, fwhm_px) for m in (mask * (rows >= 0), mask * (rows < 0)))
-
-
 def _correlation_profiles(za: np.ndarray, zb: np.ndarray, mask: np.ndarray, fwhm_px: float):
-    """R_aa, R_bb, R_ab (d = 0, 1, ... px) of two standardised maps over ``mask``."""
+    """R_aa(d), R_bb(d), R_ab(d) for d = 0, 1, ... px of two standardised aperture-sum maps over
+    ``mask``: their correlation at a shift of d (isotropic average, 1-px bins), out to
+    :data:`CORRELATION_FWHM` FWHM."""
     n = za.shape[0]
     fa, fb, fm = (np.fft.rfft2(x, s=(2 * n, 2 * n)) for x in (za, zb, mask))
     counts = np.fft.irfft2(fm * np.conj(fm), s=(2 * n, 2 * n))
@@ -181,16 +169,29 @@ def _s(corr: np.ndarray, d: float, spacing: float, n_ap: int, auto: bool, corr2:
 
 
 def local_correlations(curve_int, curve_pred) -> tuple[np.ndarray, list]:
-    """The correlations (:func:`correlations`) measured locally: in annuli of +-:data:`LOCAL_FWHM`
-    FWHM about centres one FWHM apart over the curve's separations; returns the centres (px) and
-    two independent (R_aa, R_bb, R_ab) per centre (:func:`correlations` with ``split``). How much
-    the halves share varies with the separation (static speckles inside, the turbulence's own
-    further out), so one value over the whole curve misstates both ends."""
+    """The correlations measured locally: in annuli of +-:data:`LOCAL_FWHM` FWHM about centres one
+    FWHM apart over the curve's separations; returns the centres (px) and, per centre, two
+    independent (R_aa, R_bb, R_ab), one from each half of the annulus (rows above and below the
+    star), whose product is an unbiased estimate of R^2 where the square of one estimate is biased
+    up by its noise (by ~1 / the speckles in the annulus: a narrow annulus gave intervals 20 % too
+    wide, issue 19). How much the halves share varies with the separation (static speckles inside,
+    the turbulence's own further out), so one value over the whole curve misstates both ends. The
+    frames are standardised once (per 1-px ring, so an annulus's values do not depend on the
+    others)."""
     sep = np.asarray(curve_int.sep_px, dtype=float)
     fwhm = curve_int.fwhm_px
     centres = np.arange(sep.min(), sep.max() + fwhm, fwhm)
-    return centres, [correlations(curve_int.final_frame, curve_pred.final_frame, fwhm,
-                                  max(c - LOCAL_FWHM * fwhm, 0), c + LOCAL_FWHM * fwhm, split=True) for c in centres]
+    r_min, r_max = np.maximum(centres - LOCAL_FWHM * fwhm, 0), centres + LOCAL_FWHM * fwhm
+    za, _ = _standardised(curve_int.final_frame, fwhm, r_min.min(), r_max.max())
+    zb, _ = _standardised(curve_pred.final_frame, fwhm, r_min.min(), r_max.max())
+    ring = _rings(za.shape[0])
+    upper = (np.arange(za.shape[0]) - za.shape[0] // 2)[:, None] >= 0
+    local = []
+    for lo, hi in zip(r_min, r_max):
+        annulus = (ring >= lo) & (ring <= hi)
+        local.append(tuple(_correlation_profiles(za * m, zb * m, m, fwhm)
+                           for m in ((annulus & upper).astype(float), (annulus & ~upper).astype(float))))
+    return centres, local
 
 
 def noise_covariance(curve_int, curve_pred) -> np.ndarray:

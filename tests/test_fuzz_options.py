@@ -8,6 +8,7 @@ VIP, --fwhm 1e-300 hung, --sigma 9 gave an infinite threshold (Phi(9) = 1 in a f
 option printed argparse's usage as well as the error, and a config that was not UTF-8 or a
 folder was a traceback."""
 import json
+import shutil
 
 import pytest
 
@@ -59,11 +60,7 @@ def contrast_argv(d, out, option=None, value=None) -> list[str]:
     argv = ["contrast", "--cube-int", str(d / "integrator" / "cube.fits"),
             "--angles-int", str(d / "integrator" / "angles.fits"), "--cube-pred", str(d / "predictor" / "cube.fits"),
             "--angles-pred", str(d / "predictor" / "angles.fits"), "--out", str(out)]
-    for key, v in given.items():
-        argv.append(f"{key}={v}")
-    if option is not None and option not in given:
-        argv.append(f"{option}={value}")
-    return argv
+    return argv + [f"{key}={v}" for key, v in given.items()]
 
 
 def refused(argv, capsys, named: str, out) -> None:
@@ -135,20 +132,18 @@ def _damaged_configs(tmp_path, config):
             path.mkdir()
         elif data is not None:
             path.write_bytes(data)
-        yield name, path
+        yield path
 
 
 @pytest.mark.parametrize("command", ["validate", "simulate", "observe", "run"])
 def test_every_command_refuses_a_damaged_config_naming_it(command, configs, tmp_path, capsys):
-    for _, path in _damaged_configs(tmp_path, config_for(command, configs)):
+    for path in _damaged_configs(tmp_path, config_for(command, configs)):
         argv = [command, str(path)] + ([] if command == "validate" else ["--out", str(tmp_path / "out")])
         refused(argv, capsys, path.name, tmp_path / "out")
 
 
 def test_contrast_refuses_damaged_inputs_naming_them(dataset, tmp_path, capsys):
     """The readers report and contrast share (pipelines/io.py), given each input damaged."""
-    import shutil
-
     d = tmp_path / "d"
     shutil.copytree(dataset, d)
     for rel, keep in (("integrator/cube.fits", 3000), ("predictor/angles.fits", 2000), ("psf.fits", 100)):

@@ -96,9 +96,9 @@ class AtmosphereConfig(Section):
         "as the wind would move it, a sky no predictor can predict beyond the frozen share"))
     boiling_time_s: float = Field(1.0, gt=0, le=1e4, description=(
         "decorrelation time of the 'translating' and 'slow' evolution at the DM's cutoff frequency (s), "
-        "longer at larger scales (k^(-2/3)). Choice: frozen flow is accurate over 1-10 ms (Schoeck & Spillar 2000) and wind "
-        "peaks persist over 10 s (Poyneer et al. 2009); 1 s lies between, configs/sky_sensitivity.toml "
-        "sweeps 0.1-3 s"))
+        "longer at larger scales (k^(-2/3)). Choice: frozen flow is accurate over 1-10 ms (Schoeck & "
+        "Spillar 2000) and wind peaks persist over 10 s (Poyneer et al. 2009); 1 s lies between, "
+        "configs/sky_sensitivity.toml sweeps 0.1-3 s"))
     remove_ptt: bool = Field(False, description=(
         "remove piston, tip and tilt from the turbulence (the paper's July 27 daytime test)"))
 
