@@ -33,6 +33,8 @@ class Half:
     angles: list = field(default_factory=list)
     rows: list = field(default_factory=list)
     noncoro: list = field(default_factory=list)
+    exposure: object = None  # e2e.science.exposure.ExposureFrames, frames held until composed
+    correlation: object = None  # e2e.science.exposure.SpeckleCorrelation, from the half's probe
 
 
 def cube_header(cfg: Config, camera: ScienceCamera, controller: str) -> dict:
@@ -102,3 +104,11 @@ def write_psfs(out: Path, camera: ScienceCamera, residual_opds_m: list) -> tuple
         if data is not None:
             atomic_write_hdul(out / name, fits.HDUList([fits.PrimaryHDU(data)]))
     return psf, perfect
+
+
+def write_half_psf(out: Path, name: str, camera: ScienceCamera, residual_opds_m: list) -> None:
+    """``NAME/psf.fits``: the off-axis PSF through the residuals of controller ``name`` (DN per
+    frame), with which the pipelines inject that half's fake companions (``psf.fits`` is the
+    integrator's)."""
+    psf = camera.offaxis_psf(np.array(residual_opds_m) if residual_opds_m else None)
+    atomic_write_hdul(out / name / "psf.fits", fits.HDUList([fits.PrimaryHDU(psf.astype(np.float32))]))

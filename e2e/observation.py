@@ -48,6 +48,8 @@ from .loop import ClosedLoop
 from .predictability import bound_summary
 from .rng import rng_for
 from .science import ScienceCamera, segment_schedule, snapshot_times_s
+from .science.exposure import (ExposureFrames, SpeckleCorrelation, annulus_autocorrelation, exposure_variance,
+                               exposure_windows, probe_pixels)
 from .simulation import make_loop, part_ratios, settle_frames, settled, stream_statistics
 from .stability import integrator_stability, predictor_loop_radius
 from .system import AOSystem, build_system
@@ -109,10 +111,14 @@ class Observation:
         self._last_pa = None
         self._ao_origin_k = None  # the AO frame of sky time 0, fixed at the first science frame
         self.jumps = 0
-        self.psf_samples: list[np.ndarray] = []
+        self.psf_samples: dict[str, list[np.ndarray]] = {"integrator": [], "predictor": []}  # residuals, per half
         self.training_frames_run = 0
         self.predictor_radius = None
         self.frozen_flow = dict(NOT_MEASURED)  # until trained
+        # frames with the fluctuation of their whole exposure (e2e.science.exposure), not in the exact mode
+        self.exposure = sc.frame_statistics == "exposure" and not sc.exact
+        self.windows = exposure_windows(sc.itime_s, sc.coadds, self.span_s / sc.coadds, cfg.wfs.frame_rate_hz)
+        self.speckle: dict = {}
 
     # -- helpers ------------------------------------------------------------------------------
     def _geometry(self, t_s) -> tuple[float, float, float]:
@@ -127,7 +133,36 @@ class Observation:
         return sky.utc_at(obs.date_obs, obs.start_utc_h, t_s).isoformat(timespec="milliseconds")
 
     def _open_half(self, name: str) -> Half:
-        return dataset_files.new_half(self.out, name, self.cfg, self.system, self.camera, self.n_ao)
+        """The half's files, and with ``frame_statistics = "exposure"`` its probe (:meth:`probe`)
+        and its held frames."""
+        return self.start_half(dataset_files.new_half(self.out, name, self.cfg, self.system, self.camera, self.n_ao))
+
+    def start_half(self, half: Half) -> Half:
+        """With ``frame_statistics = "exposure"``, the half's probe (:meth:`probe`) and the store of
+        its held frames; nothing otherwise."""
+        if self.exposure:
+            half.correlation = self.probe()
+            half.exposure = ExposureFrames(half.n_frames, self.n_snap, self.cfg.science.pool_snapshots)
+        return half
+
+    def probe(self) -> SpeckleCorrelation:
+        """The speckles' autocorrelation under the current controller: a burn-in (the swap's
+        transient), then ``speckle_probe_frames`` contiguous AO frames, each imaged through the
+        coronagraph (the star only, no jitter), outside the telemetry and the sky clock (both
+        halves of the paired protocol run it at the same AO frames)."""
+        self.run_ao(burn_in_frames(self.cfg), None)
+        radius = self.camera.radius_lod()
+        keep = probe_pixels(radius)
+        n = self.cfg.science.speckle_probe_frames
+        series = np.empty((n, int(keep.sum())), np.float32)
+        offset, static, count = self.camera.pointing.offset_rad, self.camera.static_opd, [0]
+
+        def on_frame(loop):
+            series[count[0]] = self.camera.star_image(loop.residual_opd_m, static, offset)[keep]
+            count[0] += 1
+
+        self.run_ao(n, None, on_frame)
+        return annulus_autocorrelation(series, radius[keep], self.cfg.wfs.frame_rate_hz)
 
     def run_ao(self, n: int, telemetry: Telemetry | None, on_frame=None) -> None:
         """``n`` AO frames (into ``telemetry`` if given), no science frame, no sky time."""
@@ -135,10 +170,11 @@ class Observation:
 
     # -- frames -------------------------------------------------------------------------------
     def science_frame(self, half: Half | None) -> None:
-        """One NIRC2 frame: its AO segments with their snapshots, the noisy frame, the sky moves on."""
+        """One NIRC2 frame: its AO segments with their snapshots, the noisy frame (held until the
+        half's end with ``frame_statistics = "exposure"``), the sky moves on."""
         times = snapshot_times_s(self.sky_time_s, self.span_s, self.n_snap)
         angles = [self._geometry(t)[0] for t in times]
-        acc = self.camera.new_accumulator()
+        acc = None if self.exposure else self.camera.new_accumulator()
         fs = self.cfg.wfs.frame_rate_hz
         if self._ao_origin_k is None:
             self._ao_origin_k = self.loop.k - int(round(self.sky_time_s * fs))
@@ -146,19 +182,51 @@ class Observation:
             start_s = self.sky_time_s + (i + 0.5) * self.span_s / self.n_seg - self.seg_frames / (2 * fs)
             self._catch_up(self._ao_origin_k + int(round(start_s * fs)))
             self._segment(acc, angles[i * self.seg_snaps:(i + 1) * self.seg_snaps], half, first=i == 0)
-        frame = acc.frame(self.detector_rng)
+        if acc is not None:
+            frame = acc.frame(self.detector_rng)
+        elif half is not None:
+            half.exposure.close_frame(self.camera.static_opd)
         pa, el, az = self._geometry(self.sky_time_s + self.span_s / 2)
         if self._last_pa is not None:  # continuous angles through the +-180 deg of a transit near the zenith
             pa = self._last_pa + (pa - self._last_pa + 180.0) % 360.0 - 180.0
         self._last_pa = pa
         if half is not None:
-            half.cube.write(frame)
+            if acc is not None:
+                self._write_frame(half, frame)
             half.angles.append(pa)
             half.rows.append((pa, self._utc(self.sky_time_s), el, az, self.sky_time_s))
-            if not self.cfg.science.coronagraph:
-                half.noncoro.append(self._cutout(frame))
         self.sky_time_s += self.period_s
         self.camera.advance(self.period_s)
+
+    def _write_frame(self, half: Half, frame: np.ndarray) -> None:
+        half.cube.write(frame)
+        if not self.cfg.science.coronagraph:
+            half.noncoro.append(self._cutout(frame))
+
+    def _finish_half(self, half: Half) -> None:
+        """Write the held frames (``frame_statistics = "exposure"``) and close the half's files."""
+        for frame in self.held_frames(half):
+            self._write_frame(half, frame)
+        dataset_files.finish_half(self.out, half)
+
+    def held_frames(self, half: Half):
+        """The half's held frames, composed (:mod:`e2e.science.exposure`) and noisy (DN), in order;
+        nothing without held frames. Records the half's speckle statistics in :attr:`speckle`."""
+        if half.exposure is None:
+            return
+        corr, radius = half.correlation, self.camera.radius_lod()
+        v_exp = exposure_variance(corr.rho, self.windows)
+        own = []
+        for image, n_own in half.exposure.compose(self.camera.star_image, corr, v_exp, radius):
+            own.append(corr.at_lod(n_own, 3.0))
+            yield self.camera.detector.frame(image + self.camera.background_e_per_s, self.detector_rng)
+        self.speckle[half.name] = {
+            "lifetime_3lod_s": corr.at_lod(corr.lifetime_s(), 3.0),
+            "realisations_exposure_3lod": corr.at_lod(1.0 / v_exp, 3.0),
+            "realisations_frame_3lod": float(np.median(own)),
+            "lifetime_s": dict(zip(corr.centres_lod.tolist(), corr.lifetime_s().tolist())),
+        }
+        half.exposure = None
 
     def _catch_up(self, target_k: int) -> None:
         """Bring the AO clock to frame ``target_k``: nothing if it is there or ahead, the missing
@@ -174,23 +242,31 @@ class Observation:
         self.run_ao(target_k - self.loop.k, None)
 
     def _segment(self, acc, angles: list, half: Half | None, first: bool) -> None:
-        """One AO segment: ``seg_frames`` frames with a snapshot every ``snapshot_every``."""
+        """One AO segment: ``seg_frames`` frames with a snapshot every ``snapshot_every`` (into
+        ``acc``, or into the half's held frames; none for a dropped frame of the exposure mode)."""
         every = self.cfg.science.snapshot_every
         count = {"k": 0, "snap": 0}
+        if acc is None and half is None:
+            angles = []
+
+        def snapshot(loop):
+            if acc is not None:
+                acc.add(self.camera.forward(loop.residual_opd_m, angles[count["snap"]]))
+            else:
+                star, companions, tilt = self.camera.forward_parts(loop.residual_opd_m, angles[count["snap"]])
+                half.exposure.add(star, companions, tilt, loop.residual_opd_m, loop.k)
+            count["snap"] += 1
 
         def on_frame(loop):
             count["k"] += 1
             if count["k"] % every == 0 and count["snap"] < len(angles):
-                acc.add(self.camera.forward(loop.residual_opd_m, angles[count["snap"]]))
-                count["snap"] += 1
-                if half is not None and half.name == "integrator" and first and count["snap"] == 1 \
-                        and len(self.psf_samples) < 8:
-                    self.psf_samples.append(loop.residual_opd_m.copy())
+                snapshot(loop)
+                if half is not None and first and count["snap"] == 1 and len(self.psf_samples[half.name]) < 8:
+                    self.psf_samples[half.name].append(loop.residual_opd_m.copy())
 
         self.run_ao(self.seg_frames, half.telemetry if half is not None else None, on_frame)
         while count["snap"] < len(angles):  # a segment shorter than snapshot_every frames
-            acc.add(self.camera.forward(self.loop.residual_opd_m, angles[count["snap"]]))
-            count["snap"] += 1
+            snapshot(self.loop)
 
     def _cutout(self, frame: np.ndarray) -> np.ndarray:
         size = self.camera.psf_size_px()
@@ -221,7 +297,7 @@ class Observation:
         integ = halves["integrator"] = self._open_half("integrator")
         for _ in range(integ.n_frames):
             self.science_frame(integ)
-        dataset_files.finish_half(self.out, integ)
+        self._finish_half(integ)
         self.train()
         self._swap()
         self._predictor_frames(halves)
@@ -235,7 +311,7 @@ class Observation:
         integ = halves["integrator"] = self._open_half("integrator")
         for _ in range(integ.n_frames):
             self.science_frame(integ)
-        dataset_files.finish_half(self.out, integ)
+        self._finish_half(integ)
         self.restore(fork)
         self._swap()
         self._predictor_frames(halves)
@@ -269,7 +345,7 @@ class Observation:
         pred = halves["predictor"] = self._open_half("predictor")
         for _ in range(pred.n_frames):
             self.science_frame(pred)
-        dataset_files.finish_half(self.out, pred)
+        self._finish_half(pred)
 
     # the state that evolves with the sky, copied at a fork (the system, read only, is shared)
     _FORKED = ("loop", "predictor", "camera", "detector_rng", "sky_time_s", "_last_pa", "_ao_origin_k", "jumps")
@@ -287,7 +363,9 @@ class Observation:
 
     def _write_products(self, halves: dict) -> dict:
         cam = self.camera
-        psf, perfect = dataset_files.write_psfs(self.out, cam, self.psf_samples)
+        psf, perfect = dataset_files.write_psfs(self.out, cam, self.psf_samples["integrator"])
+        if "predictor" in halves:
+            dataset_files.write_half_psf(self.out, "predictor", cam, self.psf_samples["predictor"])
         stats = {}
         for name, half in halves.items():
             n = half.telemetry.filled
@@ -311,6 +389,10 @@ class Observation:
             "segments_per_science_frame": self.n_seg,
             "burn_in_frames": burn_in_frames(self.cfg),
             "ao_jumps": self.jumps,
+            "frame_statistics": "exposure" if self.exposure else ("exact" if self.cfg.science.exact else "segments"),
+            # e2e.science.exposure, measured on each half's probe (empty unless frame_statistics = exposure)
+            "speckle_lifetime_3lod_s": {k: v["lifetime_3lod_s"] for k, v in self.speckle.items()},
+            "speckle": self.speckle,
             "frame_period_s": self.period_s,
             "exposure_span_s": self.span_s,
             "training_ao_frames_outside_science": self.training_frames_run,
@@ -345,4 +427,7 @@ def total_ao_frames(cfg: Config) -> int:
     n_seg, seg_frames, _ = segment_schedule(sc.ao_seconds_per_frame, sc.snapshot_every, cfg.wfs.frame_rate_hz,
                                             sc.segments(cfg.wfs.frame_rate_hz))
     per_frame = n_seg * (seg_frames + burn_in_frames(cfg))
-    return (2 * cfg.observation.frames_per_controller + 2 * cfg.observation.drop_frames) * per_frame
+    probes = 0
+    if sc.frame_statistics == "exposure" and not sc.exact:
+        probes = 2 * (sc.speckle_probe_frames + burn_in_frames(cfg))
+    return (2 * cfg.observation.frames_per_controller + 2 * cfg.observation.drop_frames) * per_frame + probes

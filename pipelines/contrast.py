@@ -75,15 +75,20 @@ def ring_apertures(frame: np.ndarray, fwhm_px: float, step_px: float = 1.0,
     """The rings of ``vip_hci.metrics.noise_per_annulus``: at radii ``init_rad_px`` (1 FWHM by
     default) + k ``step_px`` up to 2 steps inside the frame's edge, ``int(2 pi r / FWHM)``
     FWHM-diameter apertures from position angle 0. Returns ``(sep_px, sums)``, ``sums[k]`` the
-    aperture sums of ring k (frame units). VIP's noise is ``sums[k].std()`` (ddof 0)."""
-    import vip_hci as vip
-    from photutils.aperture import CircularAperture, aperture_photometry
+    aperture sums of ring k (frame units). VIP's noise is ``sums[k].std()`` (ddof 0).
 
-    frame = np.asarray(frame, dtype=float)
-    if frame.ndim != 2:
-        raise PipelineInputError(f"A noise curve needs a 2-D frame, not shape {frame.shape}.")
+    ``frame`` may be a cube (n, ny, nx): ``sums[k]`` is then (n, apertures), each frame's sums
+    on the same apertures. The sums are photutils' exact-overlap weights (its
+    ``aperture_photometry``, ``method = "exact"``) applied to every frame at once."""
+    import vip_hci as vip
+    from photutils.aperture import CircularAperture
+
+    data = np.asarray(frame, dtype=float)
+    if data.ndim not in (2, 3):
+        raise PipelineInputError(f"A noise curve needs a 2-D frame or a cube, not shape {data.shape}.")
+    cube = data if data.ndim == 3 else data[None]
     init = fwhm_px if init_rad_px is None else init_rad_px
-    cy, cx = vip.var.frame_center(frame)
+    cy, cx = vip.var.frame_center(cube[0])
     n_rings = int(np.floor((cy - init) / step_px)) - 1
     seps, sums = [], []
     for k in range(n_rings):
@@ -91,7 +96,11 @@ def ring_apertures(frame: np.ndarray, fwhm_px: float, step_px: float = 1.0,
         n_points = 2 * np.pi * rad / fwhm_px
         t = np.deg2rad(360.0 / n_points * np.arange(int(n_points)))
         xy = np.c_[cx + rad * np.cos(t), cy + rad * np.sin(t)]
-        sums.append(np.asarray(aperture_photometry(frame, CircularAperture(xy, fwhm_px / 2))["aperture_sum"]))
+        ring = np.empty((cube.shape[0], len(xy)))
+        for i, mask in enumerate(CircularAperture(xy, fwhm_px / 2).to_mask(method="exact")):
+            large, small = mask.get_overlap_slices(cube.shape[1:])
+            ring[:, i] = np.einsum("nij,ij->n", cube[:, large[0], large[1]], mask.data[small])
+        sums.append(ring if data.ndim == 3 else ring[0])
         seps.append(rad)
     return np.array(seps), sums
 
@@ -115,9 +124,9 @@ def raw_noise_curve(cube: np.ndarray, fwhm_px: float, step_px: float = 1.0
     Returns ``(sep_px, noise, frame_noise)`` in the cube's units summed over an aperture,
     ``frame_noise`` (n_frames, n_sep) each frame's curve.
     """
-    curves = [noise_curve(frame, fwhm_px, step_px) for frame in np.asarray(cube)]
-    frame_noise = np.array([c[1] for c in curves])
-    return curves[0][0], np.median(frame_noise, axis=0), frame_noise
+    sep, sums = ring_apertures(np.asarray(cube), fwhm_px, step_px)
+    frame_noise = np.array([s.std(axis=1) for s in sums]).T
+    return sep, np.median(frame_noise, axis=0), frame_noise
 
 
 # --------------------------------------------------------------------------------------------

@@ -8,11 +8,11 @@ The CLI (``pwfc contrast``), ``build_report`` and the notebooks all call these f
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from . import adi, contrast, uncertainty
+from . import adi, contrast, io, uncertainty
 from .errors import PipelineInputError
 
 # the settings a user gives, with their command-line option: (field, option, kind, lower bound,
@@ -171,24 +171,32 @@ class PairResult:
 
 def process_pair(cube_int: np.ndarray, angles_int: np.ndarray, cube_pred: np.ndarray,
                  angles_pred: np.ndarray, psf: np.ndarray, settings: ContrastSettings,
-                 transmission: np.ndarray | None = None, match: bool = True) -> PairResult:
-    """Both halves with the same rotation (``match``), crop, PSF and settings; gain C_int/C_pred
+                 transmission: np.ndarray | None = None, match: bool = True,
+                 psf_pred: np.ndarray | None = None) -> PairResult:
+    """Both halves with the same rotation (``match``), crop and settings; gain C_int/C_pred
     with its intervals, the raw-noise gain, and the rotation and throughput flags.
+
+    ``psf`` is the off-axis PSF of the integrator half, ``psf_pred`` the predictor's (default
+    ``psf``): each half's fake companions are injected with its own PSF, and its contrast is
+    normalised by that PSF's flux in a FWHM aperture (``settings.starphot`` x
+    starphot(psf_pred) / starphot(psf)), as a real companion would appear in it.
 
     The gain at 3 lambda/D is NaN when lambda/D is unknown or 3 lambda/D is not sampled.
     """
     adi.check_cube_angles(cube_int, angles_int, "integrator cube")
     adi.check_cube_angles(cube_pred, angles_pred, "predictor cube")
+    psfs, per_half = _half_psfs(psf, psf_pred, settings)
     if adi.total_rotation(np.asarray(angles_int)) == 0 and adi.total_rotation(np.asarray(angles_pred)) == 0:
-        return _raw_pair(cube_int, cube_pred, psf, settings, transmission)
+        return _raw_pair(cube_int, cube_pred, psfs, per_half, settings, transmission)
     s_int, s_pred = (adi.match_rotation(angles_int, angles_pred) if match
                      else (slice(0, len(angles_int)), slice(0, len(angles_pred))))
     radius = min(r for r in (settings.crop_radius(), adi.max_crop_radius(cube_int.shape),
                              adi.max_crop_radius(cube_pred.shape)) if r is not None)
     curves, raws = [], []
-    for cube, angles, sl in ((cube_int, angles_int, s_int), (cube_pred, angles_pred, s_pred)):
+    for cube, angles, sl, half_psf, half_settings in ((cube_int, angles_int, s_int, psfs[0], per_half[0]),
+                                                      (cube_pred, angles_pred, s_pred, psfs[1], per_half[1])):
         cropped = adi.crop_cube(cube[sl], radius)
-        curves.append(_curve(cropped, np.asarray(angles, dtype=float)[sl], psf, settings,
+        curves.append(_curve(cropped, np.asarray(angles, dtype=float)[sl], half_psf, half_settings,
                              transmission))
         raws.append(contrast.raw_noise_curve(cropped, settings.fwhm_px, settings.noise_step_px or settings.fwhm_px))
     gain = contrast.contrast_gain(curves[0], curves[1])
@@ -219,11 +227,20 @@ def _with_estimates(pair: PairResult, settings: ContrastSettings) -> PairResult:
     return pair
 
 
-def _raw_pair(cube_int, cube_pred, psf, settings, transmission) -> PairResult:
+def _half_psfs(psf, psf_pred, settings: ContrastSettings):
+    """Each half's PSF and settings (the predictor's starphot scaled by its PSF's)."""
+    if psf_pred is None:
+        return (psf, psf), (settings, settings)
+    io.check_psf(np.asarray(psf_pred), "of the predictor")
+    scale = contrast.starphot(psf_pred, settings.fwhm_px) / contrast.starphot(psf, settings.fwhm_px)
+    return (psf, psf_pred), (settings, replace(settings, starphot=settings.starphot * scale))
+
+
+def _raw_pair(cube_int, cube_pred, psfs, per_half, settings, transmission) -> PairResult:
     """Both halves by their raw noise curves (no rotation); the gain is the noise ratio, its
     covariance between samples from the frame-to-frame scatter of the per-frame curves
     (pi/2 / n: the variance of a median)."""
-    curves = [raw_curve(c, psf, settings, transmission) for c in (cube_int, cube_pred)]
+    curves = [raw_curve(c, p, s, transmission) for c, p, s in zip((cube_int, cube_pred), psfs, per_half)]
     n = min(len(curves[0].sep_px), len(curves[1].sep_px))
     gain = curves[0].contrast_student[:n] / curves[1].contrast_student[:n]
     logs = [np.log(np.maximum(c.frame_noise[:, :n], 1e-300)) for c in curves]

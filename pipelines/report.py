@@ -113,6 +113,13 @@ def _read_dataset(directory: str | Path, overrides: dict) -> tuple[Path, np.ndar
     return root, psf, summary, settings_from_summary(summary, psf, **overrides)
 
 
+def _predictor_psf(root: Path) -> np.ndarray | None:
+    """The predictor half's own off-axis PSF, ``predictor/psf.fits``, if the dataset has one
+    (``psf.fits`` is the integrator's, and both halves' when it has not)."""
+    path = root / "predictor" / "psf.fits"
+    return io.read_psf(path) if path.is_file() else None
+
+
 def _read_halves(root: Path) -> dict:
     """Both halves' cubes and angles and the vortex transmission (None when absent), checked."""
     halves = {"cubes": {h: io.read_cube(root / h / "cube.fits") for h in HALVES},
@@ -121,13 +128,15 @@ def _read_halves(root: Path) -> dict:
         adi.check_cube_angles(halves["cubes"][h], halves["angles"][h], f"{h} cube")
     trans_path = root / "transmission.fits"
     halves["transmission"] = io.read_transmission(trans_path) if trans_path.is_file() else None
+    halves["psf_predictor"] = _predictor_psf(root)
     return halves
 
 
 def _pair(psf: np.ndarray, settings: process.ContrastSettings, halves: dict) -> process.PairResult:
     cubes, angles = halves["cubes"], halves["angles"]
     return process.process_pair(cubes["integrator"], angles["integrator"], cubes["predictor"],
-                                angles["predictor"], psf, settings, transmission=halves["transmission"])
+                                angles["predictor"], psf, settings, transmission=halves["transmission"],
+                                psf_pred=halves["psf_predictor"])
 
 
 def _contrast(halves: dict, out: Path, figdir: Path, psf: np.ndarray,
@@ -195,9 +204,12 @@ def _telemetry(tele: dict[str, io.Telemetry], out: Path, figdir: Path, gain_3lod
     ref = (col("integrator", "cl_ref_nm"), col("predictor", "cl_ref_nm")) if has_ref else (None, None)
     ratios = telemetry.table1_ratios(col("integrator", "cl_filt_nm"), col("predictor", "cl_filt_nm"),
                                      col("integrator", "cl_full_nm"), col("predictor", "cl_full_nm"), *ref)
+    times = [col(h, "time_s") for h in HALVES]  # the paired protocol: the same sky times, sample for sample
+    paired = times[0].shape == times[1].shape and np.array_equal(times[0], times[1])
+    ratios["telemetry_paired"] = bool(paired)
     for name in ("filt", "full") + (("ref",) if has_ref else ()):
         est = uncertainty.log_ratio_of_medians(col("integrator", f"cl_{name}_nm"), col("predictor", f"cl_{name}_nm"),
-                                               n_blocks)
+                                               n_blocks, paired=paired)
         lo, hi = est.interval(0.68)
         ratios[f"{name}_median_ratio_lo"], ratios[f"{name}_median_ratio_hi"] = float(np.exp(lo)), float(np.exp(hi))
     ratios["contrast_gain_3lod"] = gain_3lod

@@ -46,8 +46,12 @@ def _ramps(shape: tuple[int, int], orig_shape: tuple[int, int], dangle: float) -
     return (np.fft.fftshift(_vip_phase(shape, arr_x, a, 1)), np.fft.fftshift(_vip_phase(shape, arr_y, b, 0)))
 
 
-def rotate_fft(array: np.ndarray, angle: float) -> np.ndarray:
-    """``vip_hci.preproc.derotation.rotate_fft(array, angle)``, faster (module docstring)."""
+def rotate_fft(array: np.ndarray, angle: float, rows: slice | None = None) -> np.ndarray:
+    """``vip_hci.preproc.derotation.rotate_fft(array, angle)``, faster (module docstring).
+
+    ``rows``: only these rows of the result are wanted (the others come back as zeros), so the
+    last shear, a row-wise transform, runs on them alone (:func:`frame_rotate` keeps the
+    original frame's quarter of VIP's 4x padding)."""
     y_ori, x_ori = array.shape
     angle = float(angle)
     while angle < 0:
@@ -69,11 +73,18 @@ def rotate_fft(array: np.ndarray, angle: float) -> np.ndarray:
     array_in = np.ascontiguousarray(array_in[:-1, :-1])
     shear_x, shear_y = _ramps(array_in.shape, (y_ori, x_ori), float(dangle))
     s = np.fft.fftshift(array_in).astype(complex)
-    rows = np.flatnonzero(np.any(s != 0, axis=1))  # the first shear keeps a zero row zero (VIP pads 4x)
-    s[rows] = scipy.fft.ifft(shear_x[rows] * scipy.fft.fft(s[rows], axis=1), axis=1)
+    nonzero = np.flatnonzero(np.any(s != 0, axis=1))  # the first shear keeps a zero row zero (VIP pads 4x)
+    s[nonzero] = scipy.fft.ifft(shear_x[nonzero] * scipy.fft.fft(s[nonzero], axis=1), axis=1)
     s = scipy.fft.ifft(shear_y * scipy.fft.fft(s, axis=0), axis=0)
-    s = scipy.fft.ifft(shear_x * scipy.fft.fft(s, axis=1), axis=1)
-    s = np.fft.fftshift(s).real
+    if rows is None:
+        s = np.fft.fftshift(scipy.fft.ifft(shear_x * scipy.fft.fft(s, axis=1), axis=1)).real
+    else:  # output row r is row (r + n/2) mod n before the final fftshift (n even)
+        ny = s.shape[0]
+        out_rows = np.arange(ny)[rows]
+        src = (out_rows + ny // 2) % ny
+        last = scipy.fft.ifft(shear_x[src] * scipy.fft.fft(s[src], axis=1), axis=1)
+        s = np.zeros(s.shape)
+        s[out_rows] = np.fft.fftshift(last, axes=1).real
     if y_ori % 2 or x_ori % 2:
         out = np.zeros((s.shape[0] + 1, s.shape[1] + 1))
         out[:-1, :-1] = s
@@ -81,14 +92,54 @@ def rotate_fft(array: np.ndarray, angle: float) -> np.ndarray:
     return s
 
 
+def frame_rotate(array, angle, imlib="vip-fft", interpolation="lanczos4", cxy=None, border_mode="constant",
+                 mask_val=np.nan, edge_blend=None, interp_zeros=False, ker=1):
+    """``vip_hci.preproc.derotation.frame_rotate`` with VIP's arguments; for ``imlib = 'vip-fft'``
+    with median ADI's defaults (no custom centre, no edge blending, NaN masks, no zero
+    interpolation) VIP's own padding (1.5x with NaN, then 4x with zeros), :func:`rotate_fft` on
+    the rows VIP keeps, VIP's crop and mask: the same numbers as VIP's (tests/test_pipelines_adi.py).
+    Any other case is VIP's function."""
+    from vip_hci.preproc.derotation import frame_pad
+    from vip_hci.var import frame_center
+
+    args = (array, angle, imlib, interpolation, cxy, border_mode, mask_val, edge_blend, interp_zeros, ker)
+    if (imlib != "vip-fft" or cxy is not None or edge_blend not in (None, "") or interp_zeros
+            or not np.isnan(mask_val) or np.ndim(array) != 2):
+        return _VIP_FRAME_ROTATE[0](*args)
+    array = np.asarray(array)
+    cy_ori, cx_ori = frame_center(array)
+    y_ori, x_ori = array.shape
+    mask_ori = np.where(np.isnan(array))
+    new_y, new_x = int(y_ori * 1.5), int(x_ori * 1.5)
+    new_y += (y_ori % 2 != new_y % 2)
+    new_x += (x_ori % 2 != new_x % 2)
+    prep = np.full((new_y, new_x), np.nan)
+    cy, cx = frame_center(prep)
+    y0_p, y1_p = int(cy - cy_ori), int(cy + cy_ori) + new_y % 2
+    x0_p, x1_p = int(cx - cx_ori), int(cx + cx_ori) + new_x % 2
+    prep[y0_p:y1_p, x0_p:x1_p] = array
+    prep, idx = frame_pad(prep, fac=4 / 1.5, fillwith=0, full_output=True)
+    y0, y1, x0, x1 = idx[0] + y0_p, idx[0] + y1_p, idx[2] + x0_p, idx[2] + x1_p
+    prep[np.isnan(prep)] = 0
+    out = rotate_fft(prep, angle, rows=slice(y0, y1))[y0:y1, x0:x1]
+    out[mask_ori] = mask_val
+    return out
+
+
+_VIP_FRAME_ROTATE: list = []  # VIP's frame_rotate while fast_vip_rotation holds its place
+
+
 @contextlib.contextmanager
 def fast_vip_rotation():
-    """Within the block, VIP's ``vip-fft`` rotation is :func:`rotate_fft`."""
+    """Within the block, VIP's ``vip-fft`` rotation is :func:`rotate_fft` and its frame rotation
+    :func:`frame_rotate` (median ADI derotates through it)."""
     from vip_hci.preproc import derotation
 
-    original = derotation.rotate_fft
-    derotation.rotate_fft = rotate_fft
+    original = derotation.rotate_fft, derotation.frame_rotate
+    if not _VIP_FRAME_ROTATE:
+        _VIP_FRAME_ROTATE.append(derotation.frame_rotate)
+    derotation.rotate_fft, derotation.frame_rotate = rotate_fft, frame_rotate
     try:
         yield
     finally:
-        derotation.rotate_fft = original
+        derotation.rotate_fft, derotation.frame_rotate = original

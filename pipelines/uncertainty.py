@@ -323,15 +323,31 @@ def combine(estimates: list[Estimate]) -> Estimate:
     return Estimate(mean, float(np.sqrt(within)))
 
 
-def log_ratio_of_medians(series_a: np.ndarray, series_b: np.ndarray, n_blocks: int) -> Estimate:
+def log_ratio_of_medians(series_a: np.ndarray, series_b: np.ndarray, n_blocks: int,
+                         paired: bool = False) -> Estimate:
     """ln(median a / median b) of two telemetry streams, with an error from ``n_blocks``
     contiguous blocks of each (e.g. one per science frame, whose AO segments are far apart in
-    time): the variance of ln(block median) across blocks / n_blocks, a and b added."""
+    time): the variance of ln(block median) across blocks / n_blocks, a and b added.
+
+    ``paired``: the streams are sample for sample the same stretch of sky (the paired protocol;
+    equal lengths), so their block medians share the turbulence's fluctuation: the variance is
+    the jackknife's, each block left out of both streams at once, which leaves it out."""
     a, b = np.asarray(series_a, dtype=float), np.asarray(series_b, dtype=float)
-    a, b = a[np.isfinite(a) & (a > 0)], b[np.isfinite(b) & (b > 0)]
+    if paired and len(a) != len(b):
+        raise ValueError(f"paired streams must have the same length, not {len(a)} and {len(b)}")
+    if paired:
+        keep = np.isfinite(a) & (a > 0) & np.isfinite(b) & (b > 0)
+        a, b = a[keep], b[keep]
+    else:
+        a, b = a[np.isfinite(a) & (a > 0)], b[np.isfinite(b) & (b > 0)]
     value = float(np.log(np.median(a) / np.median(b))) if len(a) and len(b) else float("nan")
     if n_blocks < 2 or len(a) < 2 * n_blocks or len(b) < 2 * n_blocks:
         return Estimate(value, float("nan"))
-    var = sum(np.var([np.log(np.median(blk)) for blk in np.array_split(x, n_blocks)], ddof=1) / n_blocks
-              for x in (a, b))
+    if paired:  # the same block left out of both: a delete-a-block jackknife of the statistic itself
+        blocks = np.array_split(np.arange(len(a)), n_blocks)
+        loo = np.array([np.log(np.median(np.delete(a, blk)) / np.median(np.delete(b, blk))) for blk in blocks])
+        var = (n_blocks - 1) / n_blocks * np.sum((loo - loo.mean()) ** 2)
+    else:
+        var = sum(np.var([np.log(np.median(blk)) for blk in np.array_split(x, n_blocks)], ddof=1) / n_blocks
+                  for x in (a, b))
     return Estimate(value, float(np.sqrt(var)))

@@ -40,6 +40,15 @@ def test_dataset_files_follow_the_format(dataset):
     assert psf.shape[0] % 2 == 1
     yy, xx = np.mgrid[:psf.shape[0], :psf.shape[1]] - psf.shape[0] // 2
     assert abs((psf * xx).sum() / psf.sum()) < 1 and abs((psf * yy).sum() / psf.sum()) < 1  # star centred
+    own = fits.getdata(out / "predictor" / "psf.fits")  # the predictor's residuals: another PSF, same geometry
+    assert own.shape == psf.shape and not np.array_equal(own, psf)
+    assert own.sum() == pytest.approx(psf.sum(), rel=0.05)
+    for key in ("speckle_lifetime_3lod_s", "speckle"):
+        assert set(summary[key]) == {"integrator", "predictor"}
+    assert summary["frame_statistics"] == "exposure"
+    for half in ("integrator", "predictor"):  # a tiny frame: 5 realisations simulated, hundreds in its 27 s
+        sp = summary["speckle"][half]
+        assert 0.001 < sp["lifetime_3lod_s"] < 1.0 and sp["realisations_frame_3lod"] < sp["realisations_exposure_3lod"]
     trans = fits.getdata(out / "transmission.fits")
     assert trans.shape[0] == 2 and np.all(np.diff(trans[0]) > 0) and 0 <= trans[1].min() < 0.2 < trans[1].max() <= 1.0
     saved = json.loads((out / "summary.json").read_text())
@@ -158,22 +167,25 @@ def test_the_reference_slopes_encode_the_controlled_part_of_the_ncpa(ho_gain):
 
 
 def _science_frames(obs, n_frames):
-    """The next ``n_frames`` integrator science frames of an Observation, as written, and their
-    parallactic angles."""
+    """The next ``n_frames`` integrator science frames of an Observation, as written (one half:
+    with ``frame_statistics = "exposure"`` its probe first, the frames composed at its end), and
+    their parallactic angles."""
     from e2e.dataset_files import Half
     from e2e.telemetry import Telemetry
 
-    frames, angles = [], []
+    frames = []
 
     class Cube:
         def write(self, frame):
             frames.append(np.array(frame, dtype=float))
 
+    half = obs.start_half(Half("integrator", n_frames, Cube(),
+                               Telemetry(n_frames * obs.n_ao, obs.system.dm.num_actuators, False, 1, {})))
     for _ in range(n_frames):
-        half = Half("integrator", 1, Cube(), Telemetry(obs.n_ao, obs.system.dm.num_actuators, False, 1, {}))
         obs.science_frame(half)
-        angles += half.angles
-    return np.array(frames), angles
+    for frame in obs.held_frames(half):
+        half.cube.write(frame)
+    return np.array(frames), half.angles
 
 
 def test_a_fork_holds_every_random_state_of_the_sky(tmp_path):
@@ -182,7 +194,7 @@ def test_a_fork_holds_every_random_state_of_the_sky(tmp_path):
     detector noise, sky clock); the frame after it differs (the sky moves on)."""
     from e2e.observation import Observation
 
-    cfg = tiny_observation(observation={"protocol": "paired"})
+    cfg = tiny_observation(observation={"protocol": "paired"}, science={"frame_statistics": "segments"})
     obs = Observation(cfg, tmp_path)
     obs.train()
     fork = obs.fork()
@@ -192,6 +204,24 @@ def test_a_fork_holds_every_random_state_of_the_sky(tmp_path):
     np.testing.assert_array_equal(again, first)
     assert pa_again == pa
     assert not np.array_equal(second, first)
+
+
+def test_a_fork_holds_every_random_state_of_the_exposure_frames(tmp_path):
+    """The same with frames composed at the half's end (frame_statistics = exposure, the
+    default): the probe, the held snapshots and the noise of two frames made from the fork are
+    those made without it, bit for bit."""
+    from e2e.observation import Observation
+
+    obs = Observation(tiny_observation(observation={"protocol": "paired"}), tmp_path)
+    assert obs.exposure
+    obs.train()
+    fork = obs.fork()
+    frames, angles = _science_frames(obs, 2)
+    obs.restore(fork)
+    again, angles_again = _science_frames(obs, 2)
+    np.testing.assert_array_equal(again, frames)
+    assert angles_again == angles
+    assert not np.array_equal(frames[0], frames[1])
 
 
 @pytest.fixture(scope="module")
@@ -232,7 +262,8 @@ def _annulus_stats(frames, obs, lo_lod=2.0, hi_lod=6.0):
     return frames.var(axis=0, ddof=1)[ring].mean(), frames.mean(axis=0)[ring].mean()
 
 
-def test_segmented_frames_have_the_statistics_of_the_exact_mode(tmp_path):
+@pytest.mark.slow
+def test_segmented_frames_have_the_statistics_of_the_exact_mode_on_the_wind_matched_sky(tmp_path):
     """2 s frames (10 x 0.2 s coadds) of the tiny system at 2-6 lambda/D: simulated exactly
     (2000 AO frames each) and as 10 segments of 20 frames 0.2 s apart (200 AO frames and 10
     burn-ins each). The mean halo agrees within 10 % (measured 0.1 %) and the frame-to-frame
@@ -250,14 +281,40 @@ def test_segmented_frames_have_the_statistics_of_the_exact_mode(tmp_path):
     turbulence beyond the DM) that 10 segments of 20 frames under-average. Issue 19 (frames with
     the speckle statistics of their whole exposure) removes that bias. On the wind-matched sky it
     passes with the KL calibration and the exact screen shifts too."""
-    sky = "wind_matched_ar1"
+    sky, seg_only = "wind_matched_ar1", {"frame_statistics": "segments"}
     exact, obs = _integrator_frames(tmp_path / "exact", 72, sky, ao_seconds_per_frame=2.0, segments_per_frame=1)
     seg, _ = _integrator_frames(tmp_path / "seg", 72, sky, ao_seconds_per_frame=0.2, segments_per_frame=10,
-                                burn_in_frames=10)
-    one, _ = _integrator_frames(tmp_path / "one", 24, sky, ao_seconds_per_frame=0.2, segments_per_frame=1)
+                                burn_in_frames=10, **seg_only)
+    one, _ = _integrator_frames(tmp_path / "one", 24, sky, ao_seconds_per_frame=0.2, segments_per_frame=1,
+                                **seg_only)
     var_exact, halo_exact = _annulus_stats(exact, obs)
     var_seg, halo_seg = _annulus_stats(seg, obs)
     var_one, _ = _annulus_stats(one, obs)
     assert halo_seg / halo_exact == pytest.approx(1.0, abs=0.10)
     assert var_seg / var_exact == pytest.approx(1.0, abs=0.10)
     assert var_one / var_exact > 1.5
+
+
+def test_exposure_frames_have_the_statistics_of_the_exact_mode(tmp_path):
+    """The default sky (translating, boiling), 2 s frames of the tiny integrator at 2-6 lambda/D,
+    72 each: exact (2000 AO frames a frame) against 10 segments of 20 frames composed with the
+    fluctuation of the whole exposure (frame_statistics = exposure, the realisations measured on
+    the 2 s probe: lifetime 32 ms at 3 lambda/D, 11 realisations simulated, 32 in the exposure).
+    Mean halo within 10 % (measured 1.000) and per-pixel frame-to-frame variance within 15 %
+    (measured 0.893 +- 0.026, jackknife over 4 interleaved quarters; an 8 s probe gives 0.918 +-
+    0.036: the probe misses a weak tail of correlation beyond ~0.2 s, which a 2 s exposure of
+    60 lifetimes feels; on the quickstart's 27 s frames the same comparison gives 0.95-0.96,
+    bench/realisations.py). The same segments taken as they are (frame_statistics = segments)
+    hold 1.9x the exact variance; the test asserts them outside 20 %, so it tells the two apart."""
+    schedule = dict(ao_seconds_per_frame=0.2, segments_per_frame=10, burn_in_frames=10)
+    exact, obs = _integrator_frames(tmp_path / "exact", 72, "translating", ao_seconds_per_frame=2.0,
+                                    segments_per_frame=1)
+    expo, obs_e = _integrator_frames(tmp_path / "expo", 72, "translating", **schedule)
+    seg, _ = _integrator_frames(tmp_path / "seg", 72, "translating", frame_statistics="segments", **schedule)
+    var_exact, halo_exact = _annulus_stats(exact, obs)
+    var_expo, halo_expo = _annulus_stats(expo, obs)
+    var_seg, _ = _annulus_stats(seg, obs)
+    assert obs_e.speckle["integrator"]["realisations_frame_3lod"] < obs_e.speckle["integrator"]["realisations_exposure_3lod"]
+    assert halo_expo / halo_exact == pytest.approx(1.0, abs=0.10)
+    assert var_expo / var_exact == pytest.approx(1.0, abs=0.15)
+    assert abs(var_seg / var_exact - 1.0) > 0.2

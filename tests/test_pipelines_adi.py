@@ -123,3 +123,28 @@ def test_fast_rotation_is_vip_s_rotation():
     ours = adi.median_adi(cube, angles)
     np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
     assert derotation.rotate_fft is not rotation.rotate_fft  # VIP's own is back after the block
+    assert derotation.frame_rotate is not rotation.frame_rotate
+
+
+def test_fast_frame_rotation_is_vip_s_frame_rotation():
+    """pipelines.rotation.frame_rotate (VIP's padding and crop, the last shear on the kept rows
+    only) against vip_hci's frame_rotate: odd and even frames, angles in every quadrant, a NaN
+    mask kept where it was; 1e-12 of the peak. With another imlib it is VIP's function."""
+    from vip_hci.preproc import derotation
+
+    from pipelines import rotation
+
+    rng = np.random.default_rng(9)
+    for n in (31, 32, 61, 64):
+        frame = rng.standard_normal((n, n))
+        frame[n // 2 - 1:n // 2 + 2, n // 2 - 1:n // 2 + 2] = np.nan
+        for angle in (-30.0, 0.0, 10.0, 44.9, 45.1, 100.0, 200.0, -170.0):
+            ref = derotation.frame_rotate(frame, angle)
+            ours = rotation.frame_rotate(frame, angle)
+            assert ours.shape == ref.shape
+            np.testing.assert_array_equal(np.isnan(ours), np.isnan(ref))
+            ok = ~np.isnan(ref)
+            np.testing.assert_allclose(ours[ok], ref[ok], rtol=0, atol=1e-12 * np.nanmax(np.abs(ref)))
+    with rotation.fast_vip_rotation():
+        ours = derotation.frame_rotate(frame, 10.0, imlib="skimage", interpolation="bicubic")
+    np.testing.assert_array_equal(ours, derotation.frame_rotate(frame, 10.0, imlib="skimage", interpolation="bicubic"))

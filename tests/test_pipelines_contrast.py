@@ -254,6 +254,24 @@ def test_pair_with_half_the_residual_has_gain_two_and_matched_rotation():
     np.testing.assert_allclose(pair.integrator.sep_lod, pair.integrator.sep_px / lod)
 
 
+def test_each_half_is_normalised_by_its_own_psf():
+    """The same cube in both halves, the predictor's PSF three times the integrator's: its fake
+    companions carry three times the flux at the same contrast and its starphot is three times
+    larger, so its contrast is a third and the gain 3 (throughput is a flux ratio); without a
+    predictor PSF, or with the integrator's, the gain is 1."""
+    rng = np.random.default_rng(4)
+    n, size, lod = 12, 49, 4.0
+    cube = rng.normal(0.0, 1.0, (n, size, size))
+    angles = np.linspace(0.0, 90.0, n)
+    settings = process.ContrastSettings(fwhm_px=1.029 * lod, pxscale_arcsec=0.01, starphot=1e4, lod_px=lod)
+    psf = _gaussian_psf(4.1)
+    same = process.process_pair(cube, angles, cube, angles, psf, settings, psf_pred=psf)
+    np.testing.assert_allclose(same.gain, 1.0, rtol=1e-12)
+    brighter = process.process_pair(cube, angles, cube, angles, psf, settings, psf_pred=3.0 * psf)
+    np.testing.assert_allclose(brighter.gain, 3.0, rtol=1e-4)
+    np.testing.assert_allclose(brighter.predictor.throughput, same.predictor.throughput, rtol=1e-4)
+
+
 def test_gain_at_interpolates_log_gain_and_refuses_extrapolation():
     from pipelines import uncertainty
 
@@ -290,3 +308,24 @@ def test_transmission_lowers_the_throughput_by_its_value(naco, naco_curve):
     np.testing.assert_allclose(with_t.contrast_student, 2.0 * naco_curve.contrast_student,
                                rtol=1e-9)
 
+
+
+def test_ring_sums_of_a_cube_are_photutils_sums_of_each_frame():
+    """The vectorised ring sums (every frame on one set of exact-overlap masks) are photutils'
+    aperture_photometry of each frame, to rounding."""
+    from photutils.aperture import CircularAperture, aperture_photometry
+
+    rng = np.random.default_rng(5)
+    cube = rng.normal(0.0, 1.0, (3, 41, 41))
+    sep, sums = contrast.ring_apertures(cube, 4.0, 2.0)
+    assert len(sums) == len(sep) > 3
+    for k, rad in enumerate(sep):
+        n_points = 2 * np.pi * rad / 4.0
+        t = np.deg2rad(360.0 / n_points * np.arange(int(n_points)))
+        xy = np.c_[20 + rad * np.cos(t), 20 + rad * np.sin(t)]
+        for f in range(3):
+            ref = np.asarray(aperture_photometry(cube[f], CircularAperture(xy, 2.0))["aperture_sum"])
+            np.testing.assert_allclose(sums[k][f], ref, rtol=1e-12, atol=1e-12)
+    one_sep, one = contrast.ring_apertures(cube[1], 4.0, 2.0)
+    np.testing.assert_array_equal(one_sep, sep)
+    np.testing.assert_array_equal(one[2], sums[2][1])

@@ -133,6 +133,36 @@ def test_ratio_of_medians_interval_covers_on_blocked_series():
     assert np.mean(hits) == pytest.approx(0.68, abs=0.08)
 
 
+def test_paired_ratio_of_medians_leaves_the_shared_sky_out():
+    """Paired streams: both halves see the same per-block level (the same sky), each its own fast
+    noise. The paired interval covers the true ratio (1.2) in 68 +- 8 % of 300 draws and is less
+    than half as wide as the unpaired one, which, adding the shared level twice, over-covers
+    (asserted above 85 %)."""
+    rng = np.random.default_rng(6)
+
+    def noise():
+        out = np.zeros(2500)
+        for i in range(1, 2500):
+            out[i] = 0.9 * out[i - 1] + 0.05 * rng.standard_normal()
+        return out
+
+    hits, wide, widths = [], [], []
+    for _ in range(300):
+        level = np.repeat(rng.normal(0, 0.1, 10), 250)
+        a, b = 1.2 * np.exp(level + noise()), np.exp(level + noise())
+        paired = uncertainty.log_ratio_of_medians(a, b, 10, paired=True)
+        unpaired = uncertainty.log_ratio_of_medians(a, b, 10)
+        lo, hi = paired.interval(0.68)
+        hits.append(lo <= np.log(1.2) <= hi)
+        lo, hi = unpaired.interval(0.68)
+        wide.append(lo <= np.log(1.2) <= hi)
+        widths.append(paired.sd / unpaired.sd)
+    assert np.mean(hits) == pytest.approx(0.68, abs=0.08)
+    assert np.mean(wide) > 0.85 and np.median(widths) < 0.5
+    with pytest.raises(ValueError):
+        uncertainty.log_ratio_of_medians(np.ones(30), np.ones(20), 2, paired=True)
+
+
 @pytest.mark.parametrize("n", [3, 5, 15])
 def test_the_log_of_a_sample_std_has_the_exact_variance(n):
     """var(ln s) of n Gaussian values against 40000 draws: psi'((n - 1) / 2) / 4 within 3 %; the

@@ -170,6 +170,24 @@ class ScienceConfig(Section):
         "choice: 10 ms at 1 kHz). With a predictor the burn-in is raised to its order + lag + 10 frames, "
         "so its history refills after the jump (summary.json: burn_in_frames)."
     )
+    frame_statistics: Literal["exposure", "segments"] = Field(
+        "exposure", description="exposure: each frame carries the AO-speckle fluctuation of its whole "
+        "exposure, its star image rescaled about the mean over a pool of the controller's residuals by "
+        "sqrt(V_exp / V_own), the realisations measured on a probe of each controller "
+        "(e2e/science/exposure.py; docs/SCIENCE.md, \"Frames\"); segments: the mean of the simulated "
+        "snapshots as they are (about segments_per_frame realisations). The exact mode is never rescaled."
+    )
+    speckle_probe_frames: int = Field(
+        2000, ge=64, le=100_000, description="Contiguous AO frames of each controller with a snapshot "
+        "every frame, on which the speckles' autocorrelation is measured (choice: 2 s at 1 kHz, some "
+        "60 lifetimes at 3 lambda/D: the lifetime to +-7 % on the tiny system, +-20 % with 1 s; "
+        "frame_statistics = exposure only)."
+    )
+    pool_snapshots: int = Field(
+        100, ge=1, le=10_000, description="Residuals of the half, evenly spread, averaged into each frame's "
+        "expected star image (choice: its error, sigma / 10 per pixel, is static on the pupil and "
+        "removed by ADI; frame_statistics = exposure only)."
+    )
     fowler_samples: int = Field(
         2, ge=2, le=64, multiple_of=2, description="Detector reads per coadd, as many at its start as at "
         "its end (NIRC2 SAMPMODE 2, CDS: 2; SAMPMODE 3, MCDS: 2 x MULTISAM; choice: CDS, as for L' in a high "

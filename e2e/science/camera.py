@@ -150,6 +150,30 @@ class ScienceCamera:
             sources.append((px + dx, py + dy, c.contrast))
         return self.optics.image(opd, self.optics.planes, self.coronagraph, sources)
 
+    def forward_parts(self, residual_opd_m: np.ndarray, parallactic_angle_deg: float = 0.0):
+        """The snapshot of :meth:`forward` split for :mod:`e2e.science.exposure`: the star's image,
+        the companions' image (e-/s/px, float64 (n, n); 0.0 without companions) and the star's tilt
+        (rad, x and y) drawn for it. Their sum is :meth:`forward`'s image."""
+        opd = self.pupil.resample(residual_opd_m) + self.static_opd
+        tilt = self.pointing.draw()
+        star = self.optics.image(opd, self.optics.planes, self.coronagraph, [(tilt[0], tilt[1], 1.0)])
+        sources = [(tilt[0] + dx, tilt[1] + dy, c.contrast) for c in self.companions
+                   for dx, dy in [sky.companion_offset(c.separation_rad, c.position_angle_deg, parallactic_angle_deg)]]
+        companions = self.optics.image(opd, self.optics.planes, self.coronagraph, sources) if sources else 0.0
+        return star, companions, tilt
+
+    def star_image(self, residual_opd_m: np.ndarray, static_opd_m: np.ndarray, tilt_rad) -> np.ndarray:
+        """The star's image (e-/s/px) through a residual (loop grid), given static aberrations
+        (science grid, m; e.g. an earlier :attr:`static_opd`) and tilt (rad): no random draw."""
+        opd = self.pupil.resample(residual_opd_m) + static_opd_m
+        return self.optics.image(opd, self.optics.planes, self.coronagraph, [(tilt_rad[0], tilt_rad[1], 1.0)])
+
+    def radius_lod(self) -> np.ndarray:
+        """Each pixel's distance from the star (pixel (n/2, n/2)) in lambda/D, (n, n)."""
+        n = self.shape[0]
+        y, x = np.indices(self.shape) - n // 2
+        return np.hypot(x, y) / self.lambda_over_d_px
+
     def __deepcopy__(self, memo):
         """A camera with the same future (the paired protocol forks the sky): its random stream
         (jitter, quasi-statics) and quasi-static state are copied; optics, grids and detector,
