@@ -226,6 +226,8 @@ class Observation:
             "realisations_frame_3lod": float(np.median(own)),
             "lifetime_s": dict(zip(corr.centres_lod.tolist(), corr.lifetime_s().tolist())),
         }
+        # the half's off-axis PSF through the pool's residuals (up to pool_snapshots, spread over the half)
+        self.psf_samples[half.name] = [res.astype(float) for _, res, _ in half.exposure.pool_for(0)]
         half.exposure = None
 
     def _catch_up(self, target_k: int) -> None:

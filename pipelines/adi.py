@@ -83,11 +83,11 @@ def median_adi(cube: np.ndarray, angles: np.ndarray, *, imlib: str = "vip-fft",
     """
     import vip_hci as vip
 
-    from .rotation import fast_vip_rotation
+    from .rotation import fast_vip_rotation, fft_threads
 
     check_cube_angles(cube, angles)
     check_imlib(imlib)
-    with fast_vip_rotation():
+    with fast_vip_rotation(fft_threads(nproc)):
         return vip.psfsub.median_sub(cube=cube, angle_list=np.asarray(angles, dtype=float),
                                      imlib=imlib, interpolation=interpolation, nproc=nproc,
                                      verbose=False)
@@ -121,10 +121,55 @@ ROTATION_TOLERANCE = 0.05
 5 % of the arc a companion sweeps, i.e. 0.05 FWHM where the rotation spans one FWHM (choice)."""
 
 
-def _window_rotations(angles: np.ndarray, n: int) -> np.ndarray:
-    """Total rotation of every run of ``n`` consecutive frames (start 0, 1, ...)."""
-    windows = np.lib.stride_tricks.sliding_window_view(_unwrapped_deg(angles), n)
-    return windows.max(axis=1) - windows.min(axis=1)
+class _WindowExtrema:
+    """Range-extremum tables of a series (a sparse table: level k holds the max and min of every
+    run of 2^k values), so that every run of n values has its rotation in O(1)."""
+
+    def __init__(self, u: np.ndarray):
+        self.size = u.size
+        self.max, self.min = [u], [u]
+        while 2 ** len(self.max) <= u.size:
+            h = 2 ** (len(self.max) - 1)
+            self.max.append(np.maximum(self.max[-1][:-h], self.max[-1][h:]))
+            self.min.append(np.minimum(self.min[-1][:-h], self.min[-1][h:]))
+
+    def rotations(self, n: int) -> np.ndarray:
+        """max - min of every run of ``n`` values (start 0, 1, ...)."""
+        k = int(n).bit_length() - 1
+        m, off = self.size - n + 1, n - 2 ** k
+        return (np.maximum(self.max[k][:m], self.max[k][off:off + m])
+                - np.minimum(self.min[k][:m], self.min[k][off:off + m]))
+
+
+def _any_match(r_int: np.ndarray, r_pred: np.ndarray) -> bool:
+    """Whether some pair rotates alike, |a - b| <= tol x min(a, b) + 1e-9: for each a the
+    predictor runs with b in [(a - 1e-9) / (1 + tol), a (1 + tol) + 1e-9], by a sorted search."""
+    b = np.sort(r_pred)
+    lo = np.searchsorted(b, (r_int - 1e-9) / (1 + ROTATION_TOLERANCE) - 1e-12, side="left")
+    hi = np.searchsorted(b, r_int * (1 + ROTATION_TOLERANCE) + 1e-9 + 1e-12, side="right")
+    return bool(np.any(hi > lo))
+
+
+def _best_pair(r_int: np.ndarray, r_pred: np.ndarray) -> tuple[int, int] | None:
+    """The runs (i, j) that rotate alike with the least mismatch (to 1e-6 deg), then the nearest
+    the switch (the integrator's end, the predictor's start), then the first; None if none. In
+    blocks of integrator runs, so that memory stays bounded."""
+    m, best = r_pred.size, None
+    step = max(1, 4_000_000 // m)
+    for i0 in range(0, r_int.size, step):
+        ri = r_int[i0:i0 + step]
+        diff = np.abs(ri[:, None] - r_pred[None, :])
+        ok = diff <= ROTATION_TOLERANCE * np.minimum(ri[:, None], r_pred[None, :]) + 1e-9
+        if not ok.any():
+            continue
+        i, j = np.nonzero(ok)
+        i = i + i0
+        keys = np.round(diff[i - i0, j], 6), (r_int.size - 1 - i) + j, i * m + j
+        k = np.lexsort(keys[::-1])[0]
+        candidate = (keys[0][k], keys[1][k], keys[2][k])
+        if best is None or candidate < best:
+            best = candidate
+    return None if best is None else divmod(int(best[2]), m)
 
 
 def match_rotation(angles_int: np.ndarray, angles_pred: np.ndarray) -> tuple[slice, slice]:
@@ -139,19 +184,15 @@ def match_rotation(angles_int: np.ndarray, angles_pred: np.ndarray) -> tuple[sli
     taken just before it). A pair that no two runs of 2 frames or more match is refused.
     """
     a_int, a_pred = np.asarray(angles_int, dtype=float), np.asarray(angles_pred, dtype=float)
+    ext_int, ext_pred = _WindowExtrema(_unwrapped_deg(a_int)), _WindowExtrema(_unwrapped_deg(a_pred))
     for n in range(min(a_int.size, a_pred.size), 1, -1):
-        r_int, r_pred = _window_rotations(a_int, n), _window_rotations(a_pred, n)
-        diff = np.abs(r_int[:, None] - r_pred[None, :])
-        allowed = ROTATION_TOLERANCE * np.minimum(r_int[:, None], r_pred[None, :]) + 1e-9
-        if not np.any(diff <= allowed):
+        r_int, r_pred = ext_int.rotations(n), ext_pred.rotations(n)
+        if not _any_match(r_int, r_pred):  # a sorted search: O(N log N) per n, not O(N^2)
             continue
-        # frames between each pair of runs and the switch: the integrator's end, the predictor's start
-        distance = (r_int.size - 1 - np.arange(r_int.size))[:, None] + np.arange(r_pred.size)[None, :]
-        # the least mismatch (to 1e-6 deg), then the nearest the switch
-        order = np.lexsort((distance.ravel(), np.round(diff, 6).ravel()))
-        best = next(k for k in order if diff.ravel()[k] <= allowed.ravel()[k])
-        i, j = divmod(int(best), r_pred.size)
-        return slice(i, i + n), slice(j, j + n)
+        pair = _best_pair(r_int, r_pred)
+        if pair is not None:
+            i, j = pair
+            return slice(i, i + n), slice(j, j + n)
     raise PipelineInputError(
         f"The integrator ({a_int.size} frames, {total_rotation(a_int):.3g} deg) and predictor "
         f"({a_pred.size} frames, {total_rotation(a_pred):.3g} deg) sequences cannot be matched: no two "

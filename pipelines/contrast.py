@@ -257,16 +257,17 @@ def contrast_curve(cube: np.ndarray, angles: np.ndarray, psf: np.ndarray, fwhm_p
     convention), ``psf`` odd-sized off-axis PSF (any normalisation), ``fwhm_px``,
     ``pxscale_arcsec``, ``starphot`` the star's flux in a 1-FWHM-diameter aperture in cube units.
     Crop the cube first (:mod:`pipelines.adi`). VIP's rotations run on
-    :func:`pipelines.rotation.rotate_fft` (the same to 1e-12, faster).
+    :func:`pipelines.rotation.rotate_fft` (the same to 1e-12, faster; its transforms on the
+    process's cores when ``nproc`` is 1).
     """
-    from .rotation import fast_vip_rotation
+    from .rotation import fast_vip_rotation, fft_threads
 
     cube = np.asarray(cube, dtype=float)
     angles = np.asarray(angles, dtype=float)
     check_contrast_inputs(cube, angles, psf, fwhm_px, pxscale_arcsec, starphot, fc_rad_sep,
                           inner_rad)
     check_imlib(imlib)
-    with fast_vip_rotation():
+    with fast_vip_rotation(fft_threads(int(nproc))):
         return _contrast_curve(cube, angles, psf, fwhm_px, pxscale_arcsec, starphot, sigma, nbranch, theta_deg,
                                inner_rad, fc_rad_sep, fc_snr, fc_iterations, noise_step_px, transmission, lod_px,
                                dict(imlib=imlib, interpolation=interpolation, nproc=int(nproc)))

@@ -148,3 +148,50 @@ def test_fast_frame_rotation_is_vip_s_frame_rotation():
     with rotation.fast_vip_rotation():
         ours = derotation.frame_rotate(frame, 10.0, imlib="skimage", interpolation="bicubic")
     np.testing.assert_array_equal(ours, derotation.frame_rotate(frame, 10.0, imlib="skimage", interpolation="bicubic"))
+
+
+def _brute_force_match(a_int, a_pred):
+    """match_rotation as first written (every pair of runs of every length compared: O(N^3)),
+    the reference of the sorted search."""
+    from pipelines.adi import ROTATION_TOLERANCE, _unwrapped_deg
+
+    def rotations(a, n):
+        w = np.lib.stride_tricks.sliding_window_view(_unwrapped_deg(a), n)
+        return w.max(axis=1) - w.min(axis=1)
+
+    for n in range(min(a_int.size, a_pred.size), 1, -1):
+        r_int, r_pred = rotations(a_int, n), rotations(a_pred, n)
+        diff = np.abs(r_int[:, None] - r_pred[None, :])
+        allowed = ROTATION_TOLERANCE * np.minimum(r_int[:, None], r_pred[None, :]) + 1e-9
+        if not np.any(diff <= allowed):
+            continue
+        distance = (r_int.size - 1 - np.arange(r_int.size))[:, None] + np.arange(r_pred.size)[None, :]
+        order = np.lexsort((distance.ravel(), np.round(diff, 6).ravel()))
+        best = next(k for k in order if diff.ravel()[k] <= allowed.ravel()[k])
+        i, j = divmod(int(best), r_pred.size)
+        return slice(i, i + n), slice(j, j + n)
+    return None
+
+
+def test_rotation_matching_is_the_brute_force_search():
+    """The sorted search (range-extremum tables, a binary search per run length, the best pair in
+    bounded blocks) picks the same runs as comparing every pair of runs, on 300 random plans
+    (uneven steps, disjoint arcs, one half rotating 1.5x faster, ties); both refuse the same."""
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        n1, n2 = rng.integers(2, 30, 2)
+        kind = rng.integers(0, 4)
+        if kind == 0:
+            a, b = np.cumsum(rng.uniform(0.5, 3, n1)), np.cumsum(rng.uniform(0.5, 3, n2))
+        elif kind == 1:
+            a, b = np.linspace(0, 40, n1), np.linspace(40, 80, n2)
+        elif kind == 2:
+            a, b = np.linspace(0, 40, n1), np.linspace(0, 60, n2)
+        else:
+            a, b = np.cumsum(rng.choice([1.0, 2.0], n1)), np.cumsum(rng.choice([1.0, 2.0], n2))
+        ref = _brute_force_match(a, b)
+        if ref is None:
+            with pytest.raises(PipelineInputError):
+                adi.match_rotation(a, b)
+        else:
+            assert adi.match_rotation(a, b) == ref

@@ -180,7 +180,8 @@ class ScienceConfig(Section):
     speckle_probe_frames: int = Field(
         2000, ge=64, le=100_000, description="Contiguous AO frames of each controller with a snapshot "
         "every frame, on which the speckles' autocorrelation is measured (choice: 2 s at 1 kHz, some "
-        "60 lifetimes at 3 lambda/D: the lifetime to +-7 % on the tiny system, +-20 % with 1 s; "
+        "150 lifetimes at 3 lambda/D on the quickstart's system; six 1 s probes of the tiny system "
+        "scattered by +-20 %, 2 s ones by +-9 %; "
         "frame_statistics = exposure only)."
     )
     pool_snapshots: int = Field(

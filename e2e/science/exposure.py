@@ -20,8 +20,9 @@ over the half, each propagated with this frame's static aberrations and pointing
 companions are kept as simulated (their own speckle noise is 1e-4 of the star's). 1 / V_exp and
 1 / V_own are the independent realisations the exposure and the simulated frame hold.
 
-rho is measured in annuli 2 lambda/D wide every lambda/D on a contiguous probe of each controller's loop (a
-snapshot every AO frame), summed to its first negative lag (:func:`annulus_autocorrelation`).
+rho is measured in annuli 2 lambda/D wide every lambda/D on a contiguous probe of each
+controller's loop (a snapshot every AO frame), summed to its first negative lag
+(:func:`annulus_autocorrelation`).
 """
 from __future__ import annotations
 
@@ -29,10 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Annuli (lambda/D) where rho is measured: centred on 1, 2, 3, ... lambda/D, each pixels within
-#: ANNULUS_HALF_WIDTH_LOD of its centre (choice: 2 lambda/D wide, so that at 3 lambda/D some 40
-#: speckles enter each estimate; a 2 s probe of the tiny system then gives the lifetime to
-#: +-7 % where 1 lambda/D gave +-12 %; s is interpolated linearly in radius between the centres)
+#: Annuli (lambda/D) where rho is measured: centred on 1, 2, 3, ... lambda/D, each the pixels
+#: within ANNULUS_HALF_WIDTH_LOD of its centre (choice: 2 lambda/D wide, so that at 3 lambda/D
+#: some 40 speckles enter each estimate, three times as many as in 1 lambda/D, where six 2 s
+#: probes of the tiny system scattered by +-9 %; s is interpolated in radius between the centres)
 ANNULUS_HALF_WIDTH_LOD = 1.0
 
 #: Every PIXEL_STRIDE-th pixel along each axis enters rho, at least (choice: speckles are
