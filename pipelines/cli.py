@@ -37,13 +37,15 @@ def _add_contrast(subparsers) -> None:
     one = p.add_argument_group("one cube")
     one.add_argument("--cube", help="ADI cube FITS (frames, y, x)")
     one.add_argument("--angles", help="parallactic angles FITS (deg, VIP convention)")
-    two = p.add_argument_group("integrator/predictor pair (same PSF)")
+    two = p.add_argument_group("integrator/predictor pair")
     two.add_argument("--cube-int", help="integrator ADI cube FITS")
     two.add_argument("--angles-int", help="integrator parallactic angles FITS")
     two.add_argument("--cube-pred", help="predictor ADI cube FITS")
     two.add_argument("--angles-pred", help="predictor parallactic angles FITS")
     two.add_argument("--no-match-rotation", action="store_true",
                      help="do not trim the pair to the same total parallactic rotation")
+    two.add_argument("--psf-pred", help="the predictor half's own off-axis PSF FITS (default: --psf for both); "
+                     "its fake companions are injected with it and its contrast normalised by its flux")
     p.add_argument("--psf", required=True, help="off-axis PSF FITS, odd-sized, star centred")
     p.add_argument("--pxscale", type=float, required=True, help="pixel scale [arcsec/px]")
     p.add_argument("--starphot", type=float, required=True,
@@ -98,6 +100,9 @@ def _mode(args) -> str:
     single = [args.cube, args.angles]
     pair = [args.cube_int, args.angles_int, args.cube_pred, args.angles_pred]
     if all(single) and not any(pair):
+        if args.psf_pred:
+            raise PipelineInputError("--psf-pred is the predictor half's PSF: give it with the four files of a pair, "
+                                     "not with --cube and --angles.")
         return "single"
     if all(pair) and not any(single):
         return "pair"
@@ -158,8 +163,9 @@ def run_contrast(args) -> int:
         return 0
     cubes = [io.read_cube(args.cube_int), io.read_cube(args.cube_pred)]
     angles = [io.read_angles(args.angles_int), io.read_angles(args.angles_pred)]
+    psf_pred = io.read_psf(args.psf_pred) if args.psf_pred else None
     pair = process.process_pair(cubes[0], angles[0], cubes[1], angles[1], psf, settings, trans,
-                                match=not args.no_match_rotation)
+                                match=not args.no_match_rotation, psf_pred=psf_pred)
     with folder.writing():
         _write_pair(folder.root, pair, settings, args.pxscale)
     print(f"pwfc contrast: wrote {out / 'contrast.csv'}, final frames, contrast.png, contrast_gain.png")

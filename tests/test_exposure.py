@@ -73,8 +73,9 @@ def test_composed_frames_have_the_variance_of_whole_exposures():
     """Synthetic speckles (1000 pixels, lifetime 4.8 frames): frames that really average 2000
     frames against frames made of 10 snapshots in 5 segments, composed about a pool of the
     other frames with s = sqrt(V_exp / V_own) from a 4000-frame probe. The per-pixel
-    frame-to-frame variance agrees within 6 % (the sampling error of 40 frames x 1000 pixels is
-    about 2 %; the snapshots as they are hold 45 times the variance) and the mean within 1 %."""
+    frame-to-frame variance agrees within 6 % (measured 1.0002; the sampling error of 40 frames x
+    1000 pixels is about 2 %; the snapshots as they are hold 32 times the variance) and the mean
+    within 1 %. A pool drawn anew for each frame gave 1.20 (its own noise in every frame)."""
     rng = np.random.default_rng(3)
     n_pix, n_frames, span = 1000, 40, 2000
     x = speckle_series(rng, n_frames * span, n_pix)
@@ -94,7 +95,6 @@ def test_composed_frames_have_the_variance_of_whole_exposures():
                                                           radius)])
     raw = np.array([x[f * span + snaps].mean(axis=0) for f in range(n_frames)])
     ratio = frames.var(axis=0, ddof=1).mean() / exact.var(axis=0, ddof=1).mean()
-    print("ratio", ratio, frames.mean() / exact.mean(), raw.var(axis=0, ddof=1).mean() / exact.var(axis=0, ddof=1).mean())
     assert ratio == pytest.approx(1.0, abs=0.06)
     assert frames.mean() / exact.mean() == pytest.approx(1.0, abs=0.01)
     assert raw.var(axis=0, ddof=1).mean() / exact.var(axis=0, ddof=1).mean() > 20

@@ -77,6 +77,20 @@ def test_contrast_pair_writes_the_gain(files, tmp_path):
     assert (tmp_path / "final_frame_predictor.fits").is_file()
 
 
+def test_contrast_pair_takes_the_predictor_s_own_psf(files, tmp_path):
+    """--psf-pred: the same cube twice, the predictor's PSF twice as bright, gain 2 (its
+    starphot doubles, its throughput does not change); with --cube alone it is refused."""
+    psf2 = io.write_fits(tmp_path / "psf2.fits", 2.0 * fits.getdata(files["psf"]))
+    argv = _args(files, tmp_path / "out", **{"--cube": None, "--angles": None,
+                                             "--cube-int": files["cube"], "--angles-int": files["angles"],
+                                             "--cube-pred": files["cube"], "--angles-pred": files["angles"],
+                                             "--psf-pred": psf2})
+    assert main(argv) == 0
+    np.testing.assert_allclose(io.read_csv(tmp_path / "out" / "contrast.csv")["gain"], 2.0, rtol=1e-4)
+    assert main(_args(files, tmp_path / "single", **{"--psf-pred": psf2})) == 2
+    assert not (tmp_path / "single").exists()
+
+
 @pytest.mark.parametrize("bad, message", [
     ({"--angles": "angles_short"}, "12 frames but its angle list has 11"),
     ({"--psf": "psf_even"}, "must be odd-sized"),
