@@ -227,7 +227,7 @@ class Observation:
             "lifetime_s": dict(zip(corr.centres_lod.tolist(), corr.lifetime_s().tolist())),
         }
         # the half's off-axis PSF through the pool's residuals (up to pool_snapshots, spread over the half)
-        self.psf_samples[half.name] = [res.astype(float) for _, res, _ in half.exposure.pool_for(0)]
+        self.psf_samples[half.name] = [res.astype(float) for _, res, _ in half.exposure.pool_residuals()]
         half.exposure = None
 
     def _catch_up(self, target_k: int) -> None:
@@ -263,7 +263,8 @@ class Observation:
             count["k"] += 1
             if count["k"] % every == 0 and count["snap"] < len(angles):
                 snapshot(loop)
-                if half is not None and first and count["snap"] == 1 and len(self.psf_samples[half.name]) < 8:
+                if acc is not None and half is not None and first and count["snap"] == 1 \
+                        and len(self.psf_samples[half.name]) < 8:  # frames held: the PSF is the pool's
                     self.psf_samples[half.name].append(loop.residual_opd_m.copy())
 
         self.run_ao(self.seg_frames, half.telemetry if half is not None else None, on_frame)

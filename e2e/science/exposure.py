@@ -143,9 +143,9 @@ def _unbiased(rho_hat: np.ndarray, n_t: int, iterations: int = 10) -> np.ndarray
     rho_hat = (rho - V_P) / (1 - V_P). Solved by fixed-point iteration (V_P ~ 2 tau / P is small;
     a 1 s probe of 30 ms speckles reads rho 6 % low at every lag without it)."""
     rho = _truncated(rho_hat)
-    window = np.ones(n_t, bool)
+    pairs, norm = _lag_pairs(np.ones(n_t, bool), rho.size)  # one contiguous window of the probe's P frames
     for _ in range(iterations):
-        v_p = float(exposure_variance(rho[None, :], window)[0])
+        v_p = float((rho[None, :pairs.size] @ pairs / norm)[0])  # exposure_variance, the pairs counted once
         rho = _truncated(rho_hat * (1.0 - v_p) + v_p)
     return rho
 
@@ -161,11 +161,17 @@ def exposure_windows(itime_s: float, coadds: int, coadd_period_s: float, frame_r
 def exposure_variance(rho: np.ndarray, windows: np.ndarray) -> np.ndarray:
     """V_exp per annulus: sum_{t, t' in W} rho(|t - t'|) / |W|^2 (rho: (n_rings, n_lags) at lags of
     one AO frame, zero beyond; windows: the indicator of :func:`exposure_windows`)."""
+    pairs, norm = _lag_pairs(windows, rho.shape[1])
+    return rho[:, :pairs.size] @ pairs / norm
+
+
+def _lag_pairs(windows: np.ndarray, n_lags: int) -> tuple[np.ndarray, float]:
+    """The pairs (t, t') of the windows at each lag |t - t'| < n_lags, and |W|^2: V_exp = rho @
+    pairs / |W|^2."""
     w = windows.astype(float)
-    n_lags = min(rho.shape[1], w.size)
+    n_lags = min(n_lags, w.size)
     pairs = np.array([w[:w.size - lag] @ w[lag:] for lag in range(n_lags)])  # ordered pairs at +lag
-    weights = np.concatenate([[pairs[0]], 2 * pairs[1:]])
-    return rho[:, :n_lags] @ weights / w.sum() ** 2
+    return np.concatenate([[pairs[0]], 2 * pairs[1:]]), w.sum() ** 2
 
 
 def snapshot_variance(rho: np.ndarray, snapshot_frames) -> np.ndarray:
@@ -247,8 +253,8 @@ class ExposureFrames:
         self._star = self._companions = 0.0
         self._frames_k = []
 
-    def pool_for(self, index: int) -> list:
-        """The pool of the expected images: the same for every frame (``index`` is unused), at
+    def pool_residuals(self) -> list:
+        """The pool of the expected images: the same for every frame, at
         most ``pool_size`` of the held residuals, evenly spread over the half. One pool for all
         keeps E from varying between frames but through their static aberrations: a pool drawn
         anew per frame (say, the other frames') adds its own sampling noise, sigma^2 / pool_size,
@@ -263,8 +269,8 @@ class ExposureFrames:
 
         ``star_image(residual, static_opd, tilt)`` is the camera's star image
         (:meth:`e2e.science.camera.ScienceCamera.star_image`)."""
-        for index, frame in enumerate(self.frames):
-            pool = self.pool_for(index)
+        pool = self.pool_residuals()
+        for frame in self.frames:
             expected = sum(star_image(res, frame.static_opd_m, tilt) for _, res, tilt in pool) / len(pool)
             v_own = snapshot_variance(correlation.rho, frame.snapshot_frames)
             scale = scale_map(fluctuation_scale(v_exp, v_own), correlation.centres_lod, radius_lod)
