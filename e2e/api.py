@@ -61,6 +61,26 @@ class Run:
     summary: dict
     frame_rate_hz: float
     volts_to_opd_um: float
+    config: Config | None = None
+    system: object | None = None  # e2e.system.AOSystem: the matrices an AOT file holds
+    pol_lag_frames: float | None = None
+
+    def write_aot(self, path: str | Path) -> Path:
+        """Write the run as an AOT FITS file (ESO's Adaptive Optics Telemetry standard, read by
+        ``aotpy``; docs/FORMATS.md, "AOT files"), atomically; ``path`` must not exist (pwfc never
+        overwrites a file it did not write). Needs a run made with ``simulate(..., slopes=True)``."""
+        from .aot import write_aot
+        from .errors import FolderError
+
+        if self.system is None or "SLOPES" not in self.telemetry.vectors:
+            raise ConfigError("an AOT file needs the run's slopes: run simulate(..., slopes=True) with "
+                              "loop.save_vectors = true.")
+        path = Path(path)
+        if path.exists() or path.is_symlink():
+            raise FolderError(f"{path} exists: write_aot writes a new file only.")
+        if not path.parent.is_dir():
+            raise FolderError(f"{path.parent} is not a folder.")
+        return write_aot(path, self.telemetry, self.system, self.config, self.summary, self.pol_lag_frames)
 
     @property
     def scalars(self) -> dict[str, np.ndarray]:
@@ -125,7 +145,7 @@ def check_simulation(cfg: Config, seconds: float, predictor: bool, label: str) -
 
 
 def simulate(cfg: Config, seconds: float | None = None, predictor: bool = False,
-             progress: Callable[[int], None] | None = None) -> Run:
+             progress: Callable[[int], None] | None = None, slopes: bool = False) -> Run:
     """Run the closed loop, as ``pwfc simulate``.
 
     Parameters
@@ -139,19 +159,25 @@ def simulate(cfg: Config, seconds: float | None = None, predictor: bool = False,
         telemetry, then swap to the predictor (the paper's protocol on sky).
     progress : callable, optional
         Called with the number of AO frames done since the last call.
+    slopes : bool
+        Keep the WFS slopes of every saved frame too, for :meth:`Run.write_aot`
+        (``pwfc simulate --aot``).
 
     Returns
     -------
     Run
         Telemetry, summary (with ``integrator``, ``predictor`` and ``ratios`` when
-        ``predictor``), and :meth:`Run.psd`.
+        ``predictor``), :meth:`Run.psd` and :meth:`Run.write_aot`.
     """
     from .simulation import simulate as _simulate
 
     check_simulation(cfg, cfg.loop.seconds if seconds is None else seconds, predictor,
                      f"seconds = {seconds}" if seconds is not None else f"loop.seconds = {cfg.loop.seconds}")
-    result = _simulate(cfg, seconds, progress=progress, with_predictor=predictor)
-    return Run(result.telemetry, result.summary, cfg.wfs.frame_rate_hz, cfg.dm.volts_to_opd_um)
+    if slopes and not cfg.loop.save_vectors:
+        raise ConfigError("slopes need the vector streams: loop.save_vectors must be true.")
+    result = _simulate(cfg, seconds, progress=progress, with_predictor=predictor, keep_slopes=slopes)
+    return Run(result.telemetry, result.summary, cfg.wfs.frame_rate_hz, cfg.dm.volts_to_opd_um, cfg,
+               result.system, result.pol_lag_frames)
 
 
 def observe(cfg: Config, out: str | Path, raw: bool = False,
@@ -229,3 +255,73 @@ def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, 
 
     campaign = load_campaign(path, overrides, settings)
     return _run_campaign(campaign, Path(out), workers=workers, resume=resume, overwrite=overwrite, labels=API)
+
+
+def predictor_config(config: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (),
+                     actuators_across: int | None = None):
+    """The ``[predictor]`` that ``pwfc predict`` evaluates: that of ``config`` (a TOML file), or
+    the defaults of an EOF predictor (``predictor.kind = "eof"``), with ``overrides``; the EOF
+    regressor check uses the telemetry's DM grid (``actuators_across``)."""
+    from .config import config_from_dict
+    from .config.base import read_toml
+
+    data = read_toml(config) if config is not None else {"predictor": {"kind": "eof"}}
+    settings = {"dm.actuators_across": int(actuators_across)} if actuators_across else {}
+    cfg = config_from_dict(data, str(config or "the default predictor"), overrides, settings)
+    if cfg.predictor is None:
+        raise ConfigError(f"{config} has no [predictor] section: pwfc predict evaluates a predictor.")
+    if cfg.predictor.kind not in ("eof", "rlmmse"):
+        raise ConfigError(f"predictor.kind = {cfg.predictor.kind!r} is invalid here: pwfc predict evaluates "
+                          "'eof' or 'rlmmse'.")
+    return cfg.predictor
+
+
+def predict(telemetry: str | Path, out: str | Path | None = None, config: str | Path | None = None,
+            overrides: list[str] | tuple[str, ...] = (), frame_rate_hz: float | None = None,
+            actuators=None, units: str | None = None, overwrite: bool = False, _labels: dict | None = None):
+    """Evaluate a predictor offline on recorded POL telemetry, as ``pwfc predict``: train on the
+    first ``predictor.training_frames`` frames, predict the rest at ``predictor.lag``, and compare
+    with holding the last value (:mod:`e2e.offline`).
+
+    Parameters
+    ----------
+    telemetry : str or Path
+        An AOT FITS file, a pwfc ``telemetry.fits``, or a plain POL array (FITS or ``.npy``,
+        frames x actuators) with ``frame_rate_hz``, ``actuators`` and ``units``
+        (:func:`pipelines.pol_input.read_pol`).
+    out : str or Path, optional
+        Output folder (new, empty, or with ``overwrite`` its own): ``predict.json`` and the
+        figure ``predict_psd.png``/``.pdf``. None: nothing is written.
+    config, overrides
+        The predictor (:func:`predictor_config`).
+
+    Returns
+    -------
+    e2e.offline.OfflineResult
+        ``summary`` (``rms_hold_nm``, ``rms_pred_nm``, ``gain``, ``gain_lo``, ``gain_hi``,
+        ``train_frames``, ``test_frames``, ``spatial_bands``, ``temporal_bands``...) and the PSDs.
+    """
+    from pipelines.outputs import API
+    from pipelines.pol_input import read_pol
+
+    from .io import OutputFolder
+    from .offline import evaluate
+
+    pol = read_pol(telemetry, frame_rate_hz, actuators, units)
+    ctrl = predictor_config(config, overrides, pol.actuators_across)
+    folder = OutputFolder(out, "predict", overwrite=overwrite, labels=_labels or API) if out is not None else None
+    if folder is not None:
+        folder.check()
+    result = evaluate(pol, ctrl)
+    if folder is not None:
+        from pipelines import figures
+
+        from .io import atomic_write_json
+
+        with folder.writing():
+            atomic_write_json(folder.root / "predict.json", result.summary)
+            f = result.frequency_hz
+            figures.psds({"POL": (f, result.psd_pol), "hold the last value": (f, result.psd_hold),
+                          f"{ctrl.kind.upper()} prediction": (f, result.psd_pred)}, folder.root / "predict_psd",
+                         title=f"Temporal error at a lag of {ctrl.lag:g} frames, on the test frames")
+    return result

@@ -75,19 +75,24 @@ def cmd_simulate(args) -> int:
     seconds = cfg.loop.seconds if args.seconds is None else args.seconds
     check_simulation(cfg, seconds, args.predictor,
                      f"--seconds {seconds}" if args.seconds is not None else f"loop.seconds = {seconds}")
+    aot = check_aot_name(args.aot, cfg)
     folder = output_folder(args, "simulate")  # before the run, so a bad --out does not waste it
     n_frames = int(round(seconds * cfg.wfs.frame_rate_hz))
     with progress_bar(n_frames, "simulate") as bar:
-        result = simulate(cfg, seconds, predictor=args.predictor, progress=bar.update)
+        result = simulate(cfg, seconds, predictor=args.predictor, progress=bar.update, slopes=aot is not None)
     out = folder.root
     with folder.writing():
         result.telemetry.write(out / "telemetry.fits")
         atomic_write_json(out / "summary.json", result.summary)
+        if aot is not None:
+            from .aot import write_aot
+
+            write_aot(out / aot, result.telemetry, result.system, cfg, result.summary, result.pol_lag_frames)
     s = result.summary
     print(f"{s['n_frames']} frames ({s['seconds']:g} s) at {s['frames_per_second']:.0f} frames/s; "
           f"median CL_filt {s['cl_filt_nm_median']:.1f} nm, CL_full {s['cl_full_nm_median']:.1f} nm, "
           f"true residual {s['residual_nm_median']:.1f} nm, H Strehl {s['strehl_h_median']:.3f}. "
-          f"Wrote {out}/telemetry.fits and summary.json.")
+          f"Wrote {out}/telemetry.fits{f', {aot}' if aot else ''} and summary.json.")
     if "ratios" in s:
         r = s["ratios"]
         if s["switch_frame"] is None:
@@ -97,6 +102,23 @@ def cmd_simulate(args) -> int:
                   f"CL_filt {r['filt_median_ratio']:.3f}, CL_full {r['full_median_ratio']:.3f}, CL_ref "
                   f"{r['ref_median_ratio']:.3f}, true residual {r['residual_median_ratio']:.3f}.")
     return 0
+
+
+def check_aot_name(name: str | None, cfg) -> str | None:
+    """The ``--aot`` file name, checked before anything runs: a plain name ending in ``.fits``,
+    written into ``--out`` (so the output folder's manifest lists it), not one of the folder's
+    other files; the run must keep its vector streams."""
+    from .config import ConfigError
+
+    if name is None:
+        return None
+    if Path(name).name != name or name in ("", ".", "..") or not name.lower().endswith(".fits"):
+        raise ConfigError(f"--aot {name!r} is invalid: give a file name ending in .fits, written into --out.")
+    if name in ("telemetry.fits", "summary.json", "manifest.json"):
+        raise ConfigError(f"--aot {name!r} is invalid: pwfc simulate writes that file itself.")
+    if not cfg.loop.save_vectors:
+        raise ConfigError("--aot needs the vector streams: loop.save_vectors must be true.")
+    return name
 
 
 def cmd_observe(args) -> int:
@@ -115,6 +137,21 @@ def cmd_observe(args) -> int:
           f"{s['wall_seconds']:.0f} s; integrator / predictor median CL_filt {r['filt_median_ratio']:.3f}, "
           f"CL_full {r['full_median_ratio']:.3f}, CL_ref {r['ref_median_ratio']:.3f}. Wrote {out}"
           f"{' (and the NIRC2 raw files in raw/)' if args.raw else ''}.")
+    return 0
+
+
+def cmd_predict(args) -> int:
+    from pipelines.outputs import CLI
+
+    from .api import predict
+
+    result = predict(args.telemetry, args.out, args.config, args.overrides, args.frame_rate_hz, args.actuators,
+                     args.units, overwrite=args.overwrite, _labels=CLI)
+    s = result.summary
+    print(f"{s['predictor'].upper()} (order {s['order']}, lag {s['lag_frames']:g} frames) trained on {s['train_frames']} "
+          f"frames, tested on {s['test_frames']}: RMS error {s['rms_hold_nm']:.1f} nm holding the last value, "
+          f"{s['rms_pred_nm']:.1f} nm predicted; gain {s['gain']:.3f} [{s['gain_lo']:.3f}, {s['gain_hi']:.3f}] (68 %). "
+          f"Wrote {args.out}/predict.json and predict_psd.png.")
     return 0
 
 
@@ -194,8 +231,27 @@ def register(sub) -> None:
     p.add_argument("--seconds", type=float, default=None, help="simulated time (s), default loop.seconds")
     p.add_argument("--predictor", action="store_true",
                    help="run [controller] while [predictor] trains on its POL, then swap to [predictor]")
+    p.add_argument("--aot", default=None, metavar="FILE",
+                   help="also write the run as an AOT FITS file (ESO's telemetry standard, read by aotpy) "
+                        "named FILE in --out: slopes, DM commands, POL, matrices, timing, atmosphere")
     add_overwrite_argument(p, "simulate")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("predict", help="a predictor evaluated offline on recorded POL telemetry (AOT, "
+                                       "telemetry.fits or a plain array)")
+    p.add_argument("telemetry", help="AOT FITS file, pwfc telemetry.fits, or a POL array (FITS or .npy, frames x "
+                                     "actuators)")
+    p.add_argument("--out", required=True, help="output folder: new, empty, or (with --overwrite) its own")
+    p.add_argument("--config", default=None, help="TOML config whose [predictor] is evaluated (default: EOF defaults)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one config value (repeatable), e.g. --set predictor.order=20")
+    p.add_argument("--frame-rate-hz", type=float, default=None, help="frame rate of a plain POL array (Hz)")
+    p.add_argument("--actuators", default=None, metavar="FILE",
+                   help="actuator layout of a plain POL array: (actuators, 2) grid indices or a square 0/1 map "
+                        "(.npy, .fits or text)")
+    p.add_argument("--units", choices=("volts", "m"), default=None, help="unit of a plain POL array")
+    add_overwrite_argument(p, "predict")
+    p.set_defaults(func=cmd_predict)
 
     p = sub.add_parser("run", help="an observing campaign: every [[dataset]], then tables and figures")
     add_config_arguments(p)

@@ -55,7 +55,9 @@ def new_half(out: Path, name: str, cfg: Config, system: AOSystem, camera: Scienc
     n = cfg.observation.frames_per_controller
     tel = Telemetry(n * ao_frames_per_frame, system.dm.num_actuators, cfg.loop.save_vectors,
                     cfg.loop.vector_decimation,
-                    telemetry_header(cfg, system, name if name == "integrator" else cfg.predictor.kind))
+                    telemetry_header(cfg, system, name if name == "integrator" else cfg.predictor.kind,
+                                     cfg.predictor.lag),  # the POL of both halves (Observation: make_loop)
+                    actuator_ij=system.dm.actuator_ij)
     cube = StreamingCube(out / name / "cube.fits", n, camera.shape, cube_header(cfg, camera, name))
     return Half(name, n, cube, tel)
 

@@ -151,6 +151,7 @@ class ClosedLoop:
         sup = self.system.support
         self._wfs_opd.ravel()[sup] = residual
         slopes = self.system.wfs.measure(self._wfs_opd, self.noise_rng)
+        self.slopes = slopes
         r, r_full, r_pol, *extra = self.reconstruction(slopes - self._s_ref)
         r_ref = r_pol if self._ref_is_pol else extra[0]
         pol = pol_commands(r_pol, self.history, self.pol_lag_frames)
@@ -209,7 +210,7 @@ class ClosedLoop:
         for _ in range(n_frames):
             self.step()
             if telemetry is not None:
-                telemetry.record(telemetry.filled, self.residual_v, self.pol_v, self.command_v,
+                telemetry.record(telemetry.filled, self.residual_v, self.pol_v, self.command_v, self.slopes,
                                  seeing_arcsec=seeing_arcsec(self.last["r0_m"]), **self.last)
             if on_frame is not None:
                 on_frame(self)

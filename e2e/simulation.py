@@ -55,7 +55,8 @@ def settle_frames(cfg: Config) -> int:
     return int(round(cfg.loop.settle_s * cfg.wfs.frame_rate_hz))
 
 
-def telemetry_header(cfg: Config, system: AOSystem, controller_name: str) -> dict:
+def telemetry_header(cfg: Config, system: AOSystem, controller_name: str, pol_lag_frames: float) -> dict:
+    """The primary header of ``telemetry.fits`` (docs/FORMATS.md)."""
     return {
         "FRAMERAT": (cfg.wfs.frame_rate_hz, "AO frame rate (Hz)"),
         "V2OPD": (cfg.dm.volts_to_opd_um, "um of OPD per volt"),
@@ -63,6 +64,9 @@ def telemetry_header(cfg: Config, system: AOSystem, controller_name: str) -> dic
         "NMODES": (min(cfg.controller.num_modes, system.calibration.num_modes), "controlled modes"),
         "CALBASIS": (system.calibration.basis, "modal basis of the calibration"),
         "DELAY": (cfg.loop.delay_frames, "true loop delay (frames)"),
+        "POLLAG": (float(pol_lag_frames), "lag of V(t - lag) in the POL (frames)"),
+        "ACTACROS": (cfg.dm.actuators_across, "actuators across the DM grid (HDU ACTUATORS)"),
+        "PITCHM": (cfg.dm.pitch_m, "actuator pitch on the primary (m)"),
         "FROZFRAC": (cfg.atmosphere.frozen_fraction, "share of controllable power in frozen flow"),
         "TURBREP": ("never", "turbulence_repeats_after_s: it never repeats"),
         "CTRLNAME": (controller_name, "controller of the run"),
@@ -106,15 +110,18 @@ def part_ratios(integrator: dict, predictor: dict) -> dict[str, float | None]:
 class SimulationResult:
     telemetry: Telemetry
     summary: dict
+    system: AOSystem | None = None  # the system it ran (its matrices, for an AOT file)
+    pol_lag_frames: float | None = None  # the lag of V(t - lag) in the POL (e2e.control.pol)
 
 
 def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int], None] | None = None,
-             with_predictor: bool = False) -> SimulationResult:
+             with_predictor: bool = False, keep_slopes: bool = False) -> SimulationResult:
     """Run ``[controller]`` for ``seconds`` (default ``cfg.loop.seconds``) and summarise it. A
     predictor (kind "eof" or "rlmmse") first runs its integrator on the training frames, then
     switches. With ``with_predictor``, ``[controller]`` (the integrator) runs while ``[predictor]``
     trains on its POL telemetry, then ``[predictor]`` takes over with its own CM, the paper's
-    protocol on sky. The summary then reports both parts and their ratios."""
+    protocol on sky. The summary then reports both parts and their ratios. ``keep_slopes`` also
+    keeps the WFS slopes of each saved frame (``telemetry.vectors["SLOPES"]``, for an AOT file)."""
     seconds = cfg.loop.seconds if seconds is None else seconds
     n_frames = max(int(round(seconds * cfg.wfs.frame_rate_hz)), 1)
     if with_predictor:
@@ -133,7 +140,8 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
         loop.listeners.append(trainee)
         swap = (trainee, system.calibration.command_matrix(cfg.predictor))
     telemetry = Telemetry(n_frames, system.dm.num_actuators, cfg.loop.save_vectors, cfg.loop.vector_decimation,
-                          telemetry_header(cfg, system, controller_name))
+                          telemetry_header(cfg, system, controller_name, loop.pol_lag_frames),
+                          actuator_ij=system.dm.actuator_ij, slopes_width=len(system.calibration.s_ref) if keep_slopes else 0)
     predictor_object = swap[0] if swap else controller
 
     def maybe_swap(lp: ClosedLoop) -> None:
@@ -181,4 +189,4 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
         if not on.any():
             log.warning("the predictor was not trained within the run (%d frames, %d training frames): "
                         "only the integrator ran", n_frames, predicting.training_frames)
-    return SimulationResult(telemetry, summary)
+    return SimulationResult(telemetry, summary, system, loop.pol_lag_frames)

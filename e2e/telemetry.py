@@ -35,14 +35,23 @@ class Telemetry:
     save_vectors: bool = True
     decimation: int = 1
     header: dict = field(default_factory=dict)
+    actuator_ij: np.ndarray | None = None
+    """Grid row and column of each controlled actuator (the vectors' column order), written as the
+    table HDU ``ACTUATORS``."""
+    slopes_width: int = 0
+    """Slopes per frame to keep as the vector stream ``SLOPES`` (raw, before S_ref is removed), for an
+    AOT file (``e2e.aot``); 0: none. They are not written to ``telemetry.fits``."""
 
     def __post_init__(self):
         self.scalars = {k: np.zeros(self.n_frames, dtype=v[1]) for k, v in SCALAR_STREAMS.items()}
         n_vec = -(-self.n_frames // self.decimation) if self.save_vectors else 0
         self.vectors = {k: np.zeros((n_vec, self.n_actuators), dtype=np.float32) for k in VECTOR_STREAMS}
+        if self.slopes_width and self.save_vectors:
+            self.vectors["SLOPES"] = np.zeros((n_vec, self.slopes_width), dtype=np.float32)
         self.filled = 0
 
-    def record(self, k: int, cl_filt_v: np.ndarray, pol_v: np.ndarray, dm_v: np.ndarray, **scalars) -> None:
+    def record(self, k: int, cl_filt_v: np.ndarray, pol_v: np.ndarray, dm_v: np.ndarray,
+               slopes: np.ndarray | None = None, **scalars) -> None:
         for name, value in scalars.items():
             self.scalars[name][k] = value
         if self.save_vectors and k % self.decimation == 0:
@@ -50,6 +59,8 @@ class Telemetry:
             self.vectors["CL_FILT"][i] = cl_filt_v
             self.vectors["POL"][i] = pol_v
             self.vectors["DM"][i] = dm_v
+            if "SLOPES" in self.vectors:
+                self.vectors["SLOPES"][i] = slopes
         self.filled = k + 1
 
     def truncated(self, n: int) -> "Telemetry":
@@ -57,6 +68,7 @@ class Telemetry:
         out = Telemetry.__new__(Telemetry)
         out.n_frames, out.n_actuators = n, self.n_actuators
         out.save_vectors, out.decimation, out.header = self.save_vectors, self.decimation, dict(self.header)
+        out.slopes_width, out.actuator_ij = self.slopes_width, self.actuator_ij
         out.scalars = {k: v[:n] for k, v in self.scalars.items()}
         n_vec = -(-n // self.decimation) if self.save_vectors else 0
         out.vectors = {k: v[:n_vec] for k, v in self.vectors.items()}
@@ -81,6 +93,11 @@ class Telemetry:
                 hdu.header["BUNIT"] = "V"
                 hdu.header["DECIMATE"] = (self.decimation, "frame step between rows")
                 hdus.append(hdu)
+        if self.actuator_ij is not None:
+            ij = np.asarray(self.actuator_ij, dtype=np.int16)
+            hdus.append(fits.BinTableHDU.from_columns([fits.Column(name="ROW", format="I", array=ij[:, 0]),
+                                                       fits.Column(name="COL", format="I", array=ij[:, 1])],
+                                                      name="ACTUATORS"))
         return fits.HDUList(hdus)
 
     def write(self, path) -> None:

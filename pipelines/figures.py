@@ -211,7 +211,8 @@ def rms_timeseries(time_s: np.ndarray, filt_nm: np.ndarray, full_nm: np.ndarray,
     return fig
 
 
-def psds(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], stem: str | Path) -> Figure:
+def psds(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], stem: str | Path,
+         title: str = "Welch PSDs of closed-loop (CL) and pseudo-open-loop (POL) telemetry") -> Figure:
     """Welch PSDs (nm^2/Hz, mean over actuators) of CL and POL telemetry, log-log."""
     fig = new_figure()
     ax = fig.add_subplot()
@@ -220,7 +221,7 @@ def psds(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], stem: str | Path) 
         ax.loglog(f[1:], p[1:], ls, color=_color(label, i), label=label)
     ax.set_xlabel("temporal frequency [Hz]")
     ax.set_ylabel(r"PSD [nm$^2$/Hz] (mean over actuators)")
-    ax.set_title("Welch PSDs of closed-loop (CL) and pseudo-open-loop (POL) telemetry")
+    ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     save(fig, stem)

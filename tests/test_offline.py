@@ -1,0 +1,118 @@
+"""`pwfc predict` (issue 21, item 2): a predictor evaluated offline on POL telemetry, with known
+answers.
+
+AR(1) POL, ``w(t + 1) = a w(t) + n`` per actuator, unit variance, prediction lag L (frames):
+holding the last value leaves ``2 (1 - a^L)``, the best predictor ``a^L w(t)`` leaves
+``1 - a^(2L)``, so the gain is ``sqrt(2 / (1 + a^L))``. A predictor trained on ``a1`` and tested on
+``a2`` leaves ``1 - 2 (a1 a2)^L + a1^(2L)``: the test that it never learns from the test frames."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from pipelines.errors import PipelineInputError
+from pipelines.pol_input import PolTelemetry
+
+LAYOUT = np.argwhere(np.ones((4, 4), bool))  # 16 actuators on a 4 x 4 grid
+
+
+def ar1(n: int, a: float, m: int = len(LAYOUT), seed: int = 0) -> np.ndarray:
+    """Unit-variance AR(1) series (frames, m), started in its stationary state."""
+    rng = np.random.default_rng(seed)
+    noise = rng.normal(size=(n, m)) * np.sqrt(1 - a * a)
+    noise[0] = rng.normal(size=m)
+    return signal.lfilter([1.0], [1.0, -a], noise, axis=0)
+
+
+def pol_of(w_v: np.ndarray, rate: float = 1000.0) -> PolTelemetry:
+    return PolTelemetry((w_v * 0.6e-6).astype(np.float32), rate, 1, LAYOUT, 4, 0.5, None, "array", "synthetic")
+
+
+def predictor(**keys):
+    from e2e.api import predictor_config
+
+    return predictor_config(overrides=[f"predictor.{k}={v}" for k, v in keys.items()], actuators_across=4)
+
+
+@pytest.mark.parametrize("kind, a, lag", [("eof", 0.5, 2.0), ("eof", 0.8, 1.0), ("rlmmse", 0.5, 2.0)])
+def test_the_gain_of_an_ar1_is_sqrt_2_over_1_plus_a_to_the_lag(kind, a, lag):
+    from e2e.offline import evaluate
+
+    keys = dict(kind=f"'{kind}'", order=2, lag=lag, training_frames=4000)
+    if kind == "rlmmse":
+        keys.update(spatial_order=1, alpha=1e-3)
+    res = evaluate(pol_of(ar1(24000, a)), predictor(**keys)).summary
+    # the least-squares fit's excess error, p / (l - p) of the optimum's variance (p regressors:
+    # EOF all 16 actuators x order 2; RLMMSE one actuator's 2, refitted as it runs)
+    p, l = (32, 4000) if kind == "eof" else (2, 4000)
+    expected = np.log(np.sqrt(2 / (1 + a ** lag))) - 0.5 * np.log(1 + p / (l - p))
+    hold_expected = np.sqrt(2 * (1 - a ** lag)) * 600  # nm: 1 V of unit variance = 600 nm
+    sd = np.log(res["gain_hi"] / res["gain"])
+    assert res["rms_hold_nm"] == pytest.approx(hold_expected, rel=0.02)
+    assert abs(np.log(res["gain"]) - expected) < 4 * sd, (res["gain"], np.exp(expected), sd)
+    # measured over 12 seeds (EOF): the claimed sd 0.00084 and 0.00035, the spread 0.0010 and 0.0004
+    assert 0.0002 < sd < 0.003
+
+
+def test_the_predictor_never_learns_from_the_test_frames():
+    """Trained on a1 = 0.5, tested on a2 = 0.9: the mismatch formula, not the test's optimum."""
+    from e2e.offline import evaluate
+
+    a1, a2, lag, n_train = 0.5, 0.9, 2, 6000
+    w = np.concatenate([ar1(n_train, a1, seed=1), ar1(20000, a2, seed=2)])
+    res = evaluate(pol_of(w), predictor(order=1, lag=lag, training_frames=n_train)).summary
+    assert res["first_test_frame"] == n_train and res["train_frames"] == n_train
+    hold, pred = 2 * (1 - a2 ** lag), 1 - 2 * (a1 * a2) ** lag + a1 ** (2 * lag)
+    assert res["gain"] == pytest.approx(np.sqrt(hold / pred), rel=0.02)  # 0.760; trained on a2: 1.051
+    assert res["gain"] < 0.85
+
+
+def test_the_bands_add_up_to_the_total():
+    from e2e.offline import evaluate
+
+    res = evaluate(pol_of(ar1(12000, 0.7)), predictor(order=2, training_frames=4000)).summary
+    m, n = 16, res["test_frames"]
+    for err in ("rms_hold_nm", "rms_pred_nm"):
+        temporal = sum(r[err] ** 2 for r in res["temporal_bands"])
+        assert temporal == pytest.approx(res[err] ** 2, rel=0.03)  # Hann-windowed periodograms
+        spatial = sum(r[err] ** 2 for r in res["spatial_bands"])
+        assert spatial < res[err] ** 2  # k = 0 (the mean over the grid) is in no band
+        assert spatial > 0.8 * res[err] ** 2  # 16 independent actuators: 1/16 of it is the mean
+    assert res["spatial_bands"][0]["lo_lod"] == 0.0 and len(res["spatial_bands"]) >= 2
+    assert n > 0 and m == res["actuators"]
+
+
+def test_too_few_test_frames_and_decimated_pol_are_one_sentence():
+    from e2e.offline import evaluate
+
+    with pytest.raises(PipelineInputError, match="leaves .* to test on"):
+        evaluate(pol_of(ar1(4100, 0.5)), predictor(order=2, training_frames=4000))
+    pol = pol_of(ar1(9000, 0.5))
+    pol.decimation = 2
+    with pytest.raises(PipelineInputError, match="every loop frame"):
+        evaluate(pol, predictor(order=2, training_frames=4000))
+
+
+def test_pwfc_predict_writes_predict_json_and_checks_its_inputs_first(tmp_path, capsys):
+    from e2e.cli import main
+
+    np.save(tmp_path / "pol.npy", (ar1(6000, 0.6) * 0.6e-6).astype(np.float32))
+    np.save(tmp_path / "layout.npy", LAYOUT)
+    base = ["predict", str(tmp_path / "pol.npy"), "--set", "predictor.training_frames=3000", "--set",
+            "predictor.order=2"]
+    plain = ["--frame-rate-hz", "1000", "--actuators", str(tmp_path / "layout.npy"), "--units", "m"]
+    assert main(base + ["--out", str(tmp_path / "bad")] + plain[2:]) == 2  # no frame rate
+    assert "frame rate" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    assert main(base + ["--out", str(tmp_path / "bad")] + plain + ["--set", "predictor.kind='integrator'"]) == 2
+    assert "predictor.kind" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    assert main(base + ["--out", str(tmp_path / "ok")] + plain) == 0
+    out = json.loads((tmp_path / "ok" / "predict.json").read_text())
+    for key in ("rms_hold_nm", "rms_pred_nm", "gain", "gain_lo", "gain_hi", "train_frames", "test_frames",
+                "spatial_bands", "temporal_bands"):
+        assert key in out
+    assert out["gain_lo"] < out["gain"] < out["gain_hi"] and out["train_frames"] == 3000
+    assert (tmp_path / "ok" / "predict_psd.png").is_file()
+    assert "gain" in capsys.readouterr().out
