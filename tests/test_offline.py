@@ -116,3 +116,24 @@ def test_pwfc_predict_writes_predict_json_and_checks_its_inputs_first(tmp_path, 
     assert out["gain_lo"] < out["gain"] < out["gain_hi"] and out["train_frames"] == 3000
     assert (tmp_path / "ok" / "predict_psd.png").is_file()
     assert "gain" in capsys.readouterr().out
+
+
+def test_the_errors_are_the_keck_filter_tools_explicit_least_squares():
+    """The Keck tool's way (explicit D and P, one solve, the test frames' D times the filter)
+    gives the same two RMS errors: ours is its batch solution, evaluated on the same frames."""
+    from e2e.control import regressors as reg
+    from e2e.offline import evaluate
+
+    w = ar1(5000, 0.9, seed=4) + 0.3 * np.roll(ar1(5000, 0.6, seed=6), 1, axis=1)  # correlated actuators
+    res = evaluate(pol_of(w), predictor(order=3, lag=2, alpha=0.5, training_frames=2500)).summary
+    train, test = w[:2500], w[2500:]
+    d_t, p_t = reg.history_matrix(train, 3, 2), reg.target_matrix(train, 3, 2)
+    gram = d_t.T @ d_t
+    gram.flat[::gram.shape[0] + 1] += 0.5 * np.mean(train ** 2)
+    filt = np.linalg.solve(gram, d_t.T @ p_t).T
+    p_test = reg.target_matrix(test, 3, 2)
+    hold = p_test - test[2:2 + len(p_test)]
+    pred = p_test - reg.history_matrix(test, 3, 2) @ filt.T
+    assert res["test_frames"] == len(p_test)
+    assert res["rms_hold_nm"] == pytest.approx(600 * np.sqrt(np.mean(hold ** 2)), rel=1e-6)
+    assert res["rms_pred_nm"] == pytest.approx(600 * np.sqrt(np.mean(pred ** 2)), rel=1e-6)

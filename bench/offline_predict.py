@@ -1,0 +1,149 @@
+"""``pwfc predict`` measured: its time on Keck-sized telemetry against the Keck filter tool's way,
+and its gains on simulated skies beside the closed loop's. Prints ONE JSON object.
+
+    python bench/offline_predict.py timing [--frames 60000] [--repeats 3]
+    python bench/offline_predict.py skies [--seconds 35] [--out DIR]
+
+``timing``: a POL array of ``--frames`` frames x the 349 Keck actuators (two frozen-flow layers
+plus noise, as ``bench/predictors.py``), EOF of order 10 trained on the first half. Ours: the API
+``e2e.predict`` end to end (read the ``.npy``, fit, predict, per-band tables with their
+jackknife, PSDs; no figure). Reference, warmed up and timed in the same run: the Keck team's
+``k2ao_compute_filter.py`` way, the explicit history matrix D (frames x order 349), ``P D^T (D
+D^T + alpha I)^-1`` solved once, the test frames' D times the filter, and the two RMS errors
+(no bands, no intervals). Medians over ``--repeats``.
+
+``skies``: the quickstart system (``configs/quickstart.toml``), on its default sky and on pure
+frozen flow (``atmosphere.frozen_fraction = 1``), ``--seconds`` s each, same seed: an integrator
+run whose POL ``pwfc predict`` evaluates with the quickstart's ``[predictor]`` (order 5, lag 2,
+17 500 training frames), and a ``--predictor`` run (integrator, then the EOF after its training)
+whose closed-loop ratios stand beside it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def keck_pol(frames: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(POL frames x 349 in m, actuator grid indices): bench/predictors.py's two frozen-flow
+    layers plus 1 % noise, in volts, times 0.6 um/V."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    from predictors import N_ACROSS, frozen_flow
+
+    from e2e.actuators import controlled_actuators
+
+    ij = controlled_actuators(N_ACROSS)
+    w = frozen_flow(ij, frames, np.random.default_rng(seed))
+    return (np.asarray(w) * 0.6e-6).astype(np.float32), ij
+
+
+def keck_tool(pol_m: np.ndarray, n_train: int, order: int, lag: int, alpha: float) -> tuple[float, float]:
+    """The filter tool's evaluation: explicit D and P, one solve, RMS without / with prediction."""
+    from e2e.control import regressors as reg
+
+    w = pol_m.astype(np.float64) / 0.6e-6
+    d_t = reg.history_matrix(w[:n_train], order, lag)
+    p_t = reg.target_matrix(w[:n_train], order, lag)
+    gram = d_t.T @ d_t
+    gram.flat[::gram.shape[0] + 1] += alpha * float(np.mean(w[:n_train] ** 2))
+    filt = np.linalg.solve(gram, d_t.T @ p_t).T
+    test = w[n_train:]
+    d_test = reg.history_matrix(test, order, lag)
+    p_test = reg.target_matrix(test, order, lag)
+    hold = p_test - test[order - 1:order - 1 + len(p_test)]
+    pred = p_test - d_test @ filt.T
+    return float(np.sqrt(np.mean(hold ** 2))), float(np.sqrt(np.mean(pred ** 2)))
+
+
+def timing(args) -> dict:
+    import e2e
+
+    pol_m, ij = keck_pol(args.frames)
+    n_train = args.frames // 2
+    with tempfile.TemporaryDirectory() as tmp:
+        np.save(Path(tmp) / "pol.npy", pol_m)
+        np.save(Path(tmp) / "ij.npy", ij)
+        sets = [f"predictor.training_frames={n_train}", "predictor.order=10"]
+
+        def ours():
+            return e2e.predict(Path(tmp) / "pol.npy", None, None, sets, 1000.0, Path(tmp) / "ij.npy", "m").summary
+
+        def reference():
+            return keck_tool(pol_m, n_train, 10, 2, 1.0)
+
+        ours(), reference()  # warm up
+        t_ours, t_ref = [], []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            s = ours()
+            t_ours.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            hold, pred = reference()
+            t_ref.append(time.perf_counter() - t0)
+    return {"frames": args.frames, "actuators": len(ij), "order": 10, "train_frames": n_train,
+            "ours_s": {"min": min(t_ours), "median": float(np.median(t_ours)), "max": max(t_ours)},
+            "reference_s": {"min": min(t_ref), "median": float(np.median(t_ref)), "max": max(t_ref)},
+            "ratio_median": float(np.median(t_ref) / np.median(t_ours)),
+            "ours_gain": s["gain"], "ours_rms_hold_nm": s["rms_hold_nm"], "ours_rms_pred_nm": s["rms_pred_nm"],
+            "reference_gain": hold / pred, "reference_rms_hold_nm": hold * 600, "reference_rms_pred_nm": pred * 600,
+            "load_avg": os.getloadavg()}
+
+
+def skies(args) -> dict:
+    import e2e
+
+    out = Path(args.out or tempfile.mkdtemp(prefix="offline_skies_"))
+    result = {}
+    for name, sets in (("default", []), ("frozen_flow", ["atmosphere.frozen_fraction=1.0"])):
+        cfg = e2e.load_config(ROOT / "configs" / "quickstart.toml", sets)
+        t0 = time.perf_counter()
+        closed = e2e.simulate(cfg, args.seconds, predictor=True).summary
+        integ = e2e.simulate(cfg, args.seconds)
+        sim_s = time.perf_counter() - t0
+        path = out / f"{name}_telemetry.fits"
+        if path.exists():
+            path.unlink()
+        integ.telemetry.write(path)
+        t0 = time.perf_counter()
+        offline = e2e.predict(path, out / f"{name}_predict", ROOT / "configs" / "quickstart.toml", sets,
+                              overwrite=True).summary
+        result[name] = {"offline": {k: offline[k] for k in ("gain", "gain_lo", "gain_hi", "rms_hold_nm", "rms_pred_nm",
+                                                            "train_frames", "test_frames")},
+                        "offline_spatial": [(r["lo_lod"], r["gain"], r["gain_lo"], r["gain_hi"])
+                                            for r in offline["spatial_bands"]],
+                        "offline_temporal": [(r["lo_hz"], r["gain"], r["gain_lo"], r["gain_hi"])
+                                             for r in offline["temporal_bands"]],
+                        "closed_loop_ratios": closed["ratios"], "switch_frame": closed["switch_frame"],
+                        "frozen_share_measured": closed.get("frozen_share_measured"),
+                        "perfect_predictor_bound": closed["perfect_predictor_bound"],
+                        "simulate_s": sim_s, "predict_s": time.perf_counter() - t0}
+    result["seconds"] = args.seconds
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="what", required=True)
+    p = sub.add_parser("timing")
+    p.add_argument("--frames", type=int, default=60000)
+    p.add_argument("--repeats", type=int, default=3)
+    p = sub.add_parser("skies")
+    p.add_argument("--seconds", type=float, default=35.0)
+    p.add_argument("--out", default=None)
+    args = parser.parse_args()
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    print(json.dumps(timing(args) if args.what == "timing" else skies(args), indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
