@@ -137,3 +137,37 @@ def test_the_errors_are_the_keck_filter_tools_explicit_least_squares():
     assert res["test_frames"] == len(p_test)
     assert res["rms_hold_nm"] == pytest.approx(600 * np.sqrt(np.mean(hold ** 2)), rel=1e-6)
     assert res["rms_pred_nm"] == pytest.approx(600 * np.sqrt(np.mean(pred ** 2)), rel=1e-6)
+
+
+@pytest.mark.slow
+def test_the_jackknife_interval_covers_the_spread_between_test_stretches_of_a_simulated_sky(tmp_path):
+    """On the simulator's own POL (the tiny system, default sky, 24 s): one EOF trained on the
+    first 4000 frames, tested on 8 disjoint stretches of 2500 frames. If the claimed sd of each
+    stretch's ln gain is right, Q = sum (ln g_i - mean)^2 / sd_i^2 follows chi-square with 7 dof;
+    sds half as large as the truth give Q ~ 28, twice as large Q ~ 1.75 (the 0.1 % tails: 0.60
+    and 24.3). Measured: Q = 9.3, gains 0.97-1.00 (4 s of training, order 4), sd 0.010-0.016; with
+    the sd halved on purpose the test fails."""
+    from scipy import stats
+
+    import e2e
+    from conftest import tiny_dict
+    from e2e.config import config_from_dict
+    from e2e.offline import evaluate
+    from pipelines.pol_input import read_pol
+
+    cfg = config_from_dict(tiny_dict())
+    e2e.simulate(cfg, seconds=24.0).telemetry.write(tmp_path / "telemetry.fits")
+    pol = read_pol(tmp_path / "telemetry.fits")
+    ctrl = predictor(order=4, training_frames=4000)
+    logs, sds = [], []
+    for i in range(8):
+        part = PolTelemetry(np.concatenate([pol.pol_m[:4000], pol.pol_m[4000 + 2500 * i:4000 + 2500 * (i + 1)]]),
+                            pol.frame_rate_hz, 1, pol.actuator_ij, pol.actuators_across, pol.pitch_m, pol.lag_frames,
+                            "telemetry", "stretch")
+        s = evaluate(part, ctrl).summary
+        logs.append(np.log(s["gain"]))
+        sds.append(np.log(s["gain_hi"] / s["gain"]))
+    logs, sds = np.array(logs), np.array(sds)
+    q = float(np.sum((logs - np.average(logs, weights=sds ** -2)) ** 2 / sds ** 2))
+    assert stats.chi2.ppf(0.001, 7) < q < stats.chi2.ppf(0.999, 7), (q, np.exp(logs), sds)
+    print(f"Q = {q:.2f} (7 dof), gains {np.round(np.exp(logs), 3)}, sd {np.round(sds, 4)}")
