@@ -105,7 +105,9 @@ def skies(args) -> dict:
     out = Path(args.out or tempfile.mkdtemp(prefix="offline_skies_"))
     result = {}
     for name, sets in (("default", []), ("frozen_flow", ["atmosphere.frozen_fraction=1.0"])):
-        cfg = e2e.load_config(ROOT / "configs" / "quickstart.toml", sets)
+        from e2e.config.campaign import load_campaign
+
+        cfg = load_campaign(ROOT / "configs" / "quickstart.toml", sets).datasets[0].config  # its first replica's sky
         t0 = time.perf_counter()
         closed = e2e.simulate(cfg, args.seconds, predictor=True).summary
         integ = e2e.simulate(cfg, args.seconds)

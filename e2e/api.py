@@ -259,13 +259,15 @@ def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, 
 
 def predictor_config(config: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (),
                      actuators_across: int | None = None):
-    """The ``[predictor]`` that ``pwfc predict`` evaluates: that of ``config`` (a TOML file), or
-    the defaults of an EOF predictor (``predictor.kind = "eof"``), with ``overrides``; the EOF
-    regressor check uses the telemetry's DM grid (``actuators_across``)."""
+    """The ``[predictor]`` that ``pwfc predict`` evaluates: that of ``config`` (a TOML file; of a
+    campaign, its shared ``[predictor]``, the ``[[dataset]]`` entries left aside), or the defaults
+    of an EOF predictor (``predictor.kind = "eof"``), with ``overrides``; the EOF regressor check
+    uses the telemetry's DM grid (``actuators_across``)."""
     from .config import config_from_dict
     from .config.base import read_toml
 
     data = read_toml(config) if config is not None else {"predictor": {"kind": "eof"}}
+    data.pop("dataset", None), data.pop("sweep", None)  # a campaign: its shared system
     settings = {"dm.actuators_across": int(actuators_across)} if actuators_across else {}
     cfg = config_from_dict(data, str(config or "the default predictor"), overrides, settings)
     if cfg.predictor is None:

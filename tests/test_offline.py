@@ -171,3 +171,22 @@ def test_the_jackknife_interval_covers_the_spread_between_test_stretches_of_a_si
     q = float(np.sum((logs - np.average(logs, weights=sds ** -2)) ** 2 / sds ** 2))
     assert stats.chi2.ppf(0.001, 7) < q < stats.chi2.ppf(0.999, 7), (q, np.exp(logs), sds)
     print(f"Q = {q:.2f} (7 dof), gains {np.round(np.exp(logs), 3)}, sd {np.round(sds, 4)}")
+
+
+def test_the_predictor_of_a_campaign_config_is_its_shared_predictor(tmp_path):
+    from pathlib import Path
+
+    from e2e.api import predictor_config
+    from e2e.config import ConfigError
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    ctrl = predictor_config(root / "quickstart.toml", ["predictor.order=4"], actuators_across=21)
+    assert (ctrl.kind, ctrl.order, ctrl.training_frames, ctrl.lag) == ("eof", 4, 17500, 2.0)
+    with pytest.raises(ConfigError, match="no \\[predictor\\]"):
+        predictor_config(_integrator_only(tmp_path), actuators_across=21)
+
+
+def _integrator_only(folder):
+    path = folder / "integrator.toml"
+    path.write_text("[controller]\ngain = 0.4\n")
+    return path
