@@ -14,7 +14,7 @@ commands), the slopes in the PyWFS's own normalised units:
   gain residual_commands(t)``, the AOT time filter ``[gain] / [1, -leak]``), the frame rate, the
   delay (frames), the control matrix (m per slope unit), the zonal interaction matrix (slope
   units per m of each actuator) and the modal matrices (modes to commands, measurements to
-  modes: the calibration's M2C and reconstructor);
+  modes: the calibration's M2C and reconstructor), with the modes' OPD maps on the pupil grid;
 - ``AtmosphericParameters``: r0 and seeing at 500 nm over time, each layer's Cn2 weight, height,
   outer scale, wind speed and direction (AOT: deg from North, increasing eastward; we put North
   along +y and East along -x of the pupil grid, the sky seen from below);
@@ -65,6 +65,15 @@ def _atmosphere(aotpy, cfg, time_s: np.ndarray, r0_m: np.ndarray, time):
                                      row([_wind_north_east_deg(lay.direction_deg) for lay in layers]), "deg"))
 
 
+def _mode_maps(system) -> np.ndarray:
+    """(modes, n, n): the OPD the DM makes for a unit amplitude of each calibrated mode (m per m,
+    unit RMS over the pupil for the KL basis), on the pupil grid of ``KECK_DIAMETER_M / n`` per
+    pixel: what the modal coefficients of the POL (``modes_to_commands``) multiply."""
+    n = system.n
+    maps = system.dm.opd_m(system.calibration.m2c) * 1e9  # (pixels, modes): m2c is V per nm
+    return maps.T.reshape(-1, n, n)
+
+
 def aot_system(telemetry, system, cfg, summary: dict):
     """The ``aotpy.AOSystem`` of a run (module docstring). ``telemetry`` must hold its vector
     streams and slopes (``Telemetry(slopes_width=n_slopes)``)."""
@@ -107,6 +116,7 @@ def aot_system(telemetry, system, cfg, summary: dict):
         control_matrix=_image(aotpy, "control matrix", (system.cm * m_per_v).reshape(len(ij), 2, n_sub)),
         interaction_matrix=_image(aotpy, "interaction matrix", (system.zonal_im / m_per_v).reshape(2, n_sub, len(ij))
                                   .transpose(1, 0, 2)),
+        modes=_image(aotpy, "modes", _mode_maps(system)),
         modes_to_commands=_image(aotpy, "modes to commands", cal.m2c * m_per_v * 1e9, "m per m"),
         measurements_to_modes=_image(aotpy, "measurements to modes",
                                      (cal.reconstructor * 1e-9).reshape(cal.num_modes, 2, n_sub), "m"))

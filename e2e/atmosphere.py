@@ -134,7 +134,12 @@ class LayerSpec:
 
 
 def layer_specs(cfg: AtmosphereConfig) -> list[LayerSpec]:
-    """The layers of ``cfg``: KAON 303 or one ground layer, speeds scaled by ``wind_speed_scale``."""
+    """The layers of ``cfg``: KAON 303, one ground layer or the custom ``layers``, speeds scaled by
+    ``wind_speed_scale``, Cn2 shares normalised to 1."""
+    if cfg.profile == "custom":
+        total = sum(lay.cn2_fraction for lay in cfg.layers)
+        return [LayerSpec(lay.altitude_m, lay.cn2_fraction / total, lay.speed_mps * cfg.wind_speed_scale,
+                          lay.direction_deg) for lay in cfg.layers]
     table = ((0.0, 1.0, cfg.wind_speed_mps),) if cfg.profile == "single" else KAON303
     dirs = cfg.wind_direction_deg
     if isinstance(dirs, list):

@@ -2,9 +2,11 @@
 
 Python API: ``pipelines.contrast_gain(dataset_dir)`` (both halves' curves, the gain and its
 intervals), ``pipelines.build_report(dataset_dir)`` (every table and figure of ``pwfc report``),
-``pipelines.contrast_curve(cube, angles, psf, ...)`` (one cube, VIP's curve).
+``pipelines.contrast_curve(cube, angles, psf, ...)`` (one cube, VIP's curve),
+``pipelines.measure_sky(telemetry)`` (frozen-flow layers, frozen share and r0 of POL telemetry).
 """
-_API = {"contrast_gain": "report", "build_report": "report", "contrast_curve": "contrast"}
+_API = {"contrast_gain": "report", "build_report": "report", "contrast_curve": "contrast",
+        "measure_sky": "sky_estimate"}
 __all__ = list(_API)
 
 

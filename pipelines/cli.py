@@ -26,6 +26,37 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``contrast`` and ``report`` subcommands to ``pwfc``'s subparsers."""
     _add_contrast(subparsers)
     _add_report(subparsers)
+    _add_sky(subparsers)
+
+
+def _add_sky(subparsers) -> None:
+    p = subparsers.add_parser(
+        "sky", help="the sky measured from POL telemetry: frozen-flow layers, their share, r0",
+        description="Poyneer, van Dam & Veran 2009's wind peaks in the POL's spatial Fourier modes (the layers "
+                    "and the frozen share), r0 from the modal variances (AOT files with their modes); writes "
+                    "sky.json, an [atmosphere] section pwfc configs accept (atmosphere.toml) and a figure.")
+    p.add_argument("telemetry", help="AOT FITS file, pwfc telemetry.fits, or a POL array (FITS or .npy, frames x "
+                                     "actuators)")
+    p.add_argument("--out", required=True, help="output directory: new, empty, or (with --overwrite) its own")
+    p.add_argument("--frame-rate-hz", type=float, default=None, help="frame rate of a plain POL array (Hz)")
+    p.add_argument("--actuators", default=None, help="actuator layout of a plain POL array (see pwfc predict)")
+    p.add_argument("--units", choices=("volts", "m"), default=None, help="unit of a plain POL array")
+    p.add_argument("--outer-scale-m", type=float, default=20.0, help="von Karman outer scale for r0 (m) [20]")
+    _add_overwrite(p, "sky")
+    p.set_defaults(func=run_sky)
+
+
+def run_sky(args) -> int:
+    from .sky_estimate import measure_sky
+
+    est = measure_sky(args.telemetry, args.out, args.frame_rate_hz, args.actuators, args.units, args.outer_scale_m,
+                      overwrite=args.overwrite, labels=CLI)
+    winds = "; ".join(f"{lay['speed_mps']:.1f} m/s to {lay['direction_deg']:.0f} deg ({lay['power_fraction']:.1%})"
+                      for lay in est.layers) or "none above the noise"
+    r0 = f"r0 = {est.r0_m * 100:.1f} cm at 500 nm" if est.r0_m is not None else f"r0 {est.r0_note}"
+    print(f"Frozen flow: {winds}; frozen share {est.frozen_share:.3f}; {r0}. Wrote {args.out}/sky.json"
+          f"{', atmosphere.toml' if est.layers else ''} and sky.png.")
+    return 0
 
 
 def _add_contrast(subparsers) -> None:

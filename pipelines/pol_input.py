@@ -240,6 +240,34 @@ def read_aot(path, min_frames: int = 2) -> PolTelemetry:
     return PolTelemetry(pol, rate / decimation, decimation, ij, across, pitch, lag, "aot", str(path))
 
 
+def read_modal_basis(path):
+    """The modal basis of an AOT file's first control loop (:class:`pipelines.sky_estimate.ModalBasis`:
+    ``modes_to_commands``, the ``modes`` maps, the telescope's pupil and its pixel), or None
+    where the file lacks any of them."""
+    import aotpy
+
+    from .sky_estimate import ModalBasis
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            system = aotpy.AOSystem.read_from_file(str(path), file_type="fits")
+    except Exception:  # not an AOT file, or damaged: read_pol says which
+        return None
+    loops = [lp for lp in system.loops if isinstance(lp, aotpy.ControlLoop)]
+    tel = system.main_telescope
+    if not loops or loops[0].modes is None or loops[0].modes_to_commands is None or tel is None \
+            or tel.pupil_mask is None or not tel.enclosing_diameter:
+        return None
+    maps, m2c = np.asarray(loops[0].modes.data, dtype=float), np.asarray(loops[0].modes_to_commands.data, dtype=float)
+    pupil = np.asarray(tel.pupil_mask.data, dtype=float)
+    if maps.ndim != 3 or m2c.ndim != 2 or maps.shape[0] != m2c.shape[1] or maps.shape[1:] != pupil.shape \
+            or not (np.all(np.isfinite(maps)) and np.all(np.isfinite(m2c))):
+        raise PipelineInputError(f"The AOT file {path} has modes {maps.shape}, modes_to_commands {m2c.shape} and a "
+                                 f"pupil {pupil.shape} that do not fit together.")
+    return ModalBasis(m2c, maps, pupil, float(tel.enclosing_diameter) / pupil.shape[0])
+
+
 def read_pwfc_telemetry(path, hdul, min_frames: int = 2, actuators=None) -> PolTelemetry:
     """The POL of pwfc's ``telemetry.fits`` (docs/FORMATS.md), ``hdul`` open."""
     header = hdul[0].header

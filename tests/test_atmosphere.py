@@ -421,6 +421,28 @@ def test_kaon303_profile_and_wind_scaling():
     assert layer_specs(AtmosphereConfig(profile="single"))[0].direction_deg == 0.0
 
 
+def test_a_custom_profile_of_kaon303s_layers_is_kaon303_bit_for_bit():
+    """The 'custom' profile (what pwfc sky writes) builds its layers as the tabulated ones do:
+    KAON 303 given layer by layer (shares unnormalised) is the same sky, frame for frame."""
+    from e2e.config import ConfigError, config_from_dict
+
+    dirs = KAON303_DIRECTIONS_DEG
+    layers = [{"altitude_m": h, "cn2_fraction": 0.5 * f, "speed_mps": v, "direction_deg": d}
+              for (h, f, v), d in zip(KAON303, dirs)]
+    custom = config_from_dict({"atmosphere": {"profile": "custom", "layers": layers, "wind_speed_scale": 2.0}})
+    assert layer_specs(custom.atmosphere) == pytest.approx(layer_specs(AtmosphereConfig(wind_speed_scale=2.0)))
+    a, b = (Atmosphere(c, 24, 10.95, np.random.default_rng(8), control_limit_per_m=0.5 / 0.56)
+            for c in (custom.atmosphere, AtmosphereConfig(wind_speed_scale=2.0)))
+    for t in (0.0, 0.4, 1.3):
+        np.testing.assert_array_equal(a.opd_m(t), b.opd_m(t))
+    for bad, phrase in (({"profile": "custom"}, "at least one"),
+                        ({"profile": "single", "layers": layers[:1]}, "not 'custom'"),
+                        ({"profile": "custom", "layers": layers[:1], "wind_direction_deg": 10.0}, "each layer"),
+                        ({"profile": "custom", "layers": [{"cn2_fraction": 0.0, "speed_mps": 5.0}]}, "cn2_fraction")):
+        with pytest.raises(ConfigError, match=phrase):
+            config_from_dict({"atmosphere": bad})
+
+
 def test_seeing_series_scales_the_phase_as_r0_to_the_minus_five_sixths(rng):
     cfg = AtmosphereConfig(profile="single", wind_speed_mps=0.0, r0_m=[[0.0, 0.2], [1.0, 0.1]], frozen_fraction=1.0)
     atm = Atmosphere(cfg, 32, 10.95, rng, control_limit_per_m=0.5 / 0.56)

@@ -58,6 +58,17 @@ system closes on; 1000 m is no turbulence at all, as a test that wants none sets
 docs/SOURCES.md)."""
 
 
+class LayerConfig(Section):
+    """One turbulent layer of the ``"custom"`` profile (what ``pwfc sky`` measures in telemetry)."""
+
+    cn2_fraction: float = Field(gt=0, le=1, description="share of the Cn2 (the profile's shares are normalised to 1)")
+    speed_mps: float = Field(ge=0, le=100, description="wind speed (m/s)")
+    direction_deg: float = Field(0.0, ge=-360, le=360, description=(
+        "direction the layer moves to (deg, counter-clockwise from +x)"))
+    altitude_m: float = Field(0.0, ge=0, le=30000, description=(
+        "altitude (m); on axis, one guide star: it changes nothing the loop sees (telemetry does not measure it)"))
+
+
 class AtmosphereConfig(Section):
     """Turbulence: KAON 303 seven layers (or one), frozen flow plus evolution, on sky or played on
     the DM (daytime tests); it never repeats."""
@@ -65,9 +76,12 @@ class AtmosphereConfig(Section):
     mode: Literal["sky", "dm"] = Field("sky", description=(
         "'sky': full turbulence (all spatial frequencies, aliasing on the PyWFS); 'dm': turbulence "
         "fitted by the DM influence functions and played on the DM, as in the paper's daytime tests"))
-    profile: Literal["kaon303", "single"] = Field("kaon303", description=(
+    profile: Literal["kaon303", "single", "custom"] = Field("kaon303", description=(
         "'kaon303': the seven layers of KAON 303 (as in hcipy.make_keck_atmospheric_layers); "
-        "'single': one ground layer at wind_speed_mps"))
+        "'single': one ground layer at wind_speed_mps; 'custom': the [[atmosphere.layers]] given "
+        "(e.g. by pwfc sky from telemetry)"))
+    layers: list[LayerConfig] = Field(default_factory=list, description=(
+        "the layers of the 'custom' profile, each {cn2_fraction, speed_mps, direction_deg, altitude_m}"))
     r0_m: float | list[list[float]] = Field(0.20, description=(
         "Fried parameter at 500 nm (m); 0.20 m is KAON 303's (hcipy default); or a seeing time "
         "series [[time_s, r0_m], ...] as a DIMM gives, linearly interpolated"))
@@ -105,7 +119,7 @@ class AtmosphereConfig(Section):
     @model_validator(mode="before")
     @classmethod
     def _default_directions(cls, data):
-        if isinstance(data, dict) and "wind_direction_deg" not in data and data.get("profile") == "single":
+        if isinstance(data, dict) and "wind_direction_deg" not in data and data.get("profile") in ("single", "custom"):
             data = {**data, "wind_direction_deg": 0.0}
         return data
 
@@ -126,6 +140,15 @@ class AtmosphereConfig(Section):
 
     @model_validator(mode="after")
     def _one_direction_per_layer(self):
+        if self.profile == "custom" or self.layers:
+            if self.profile != "custom":
+                raise ValueError("atmosphere.layers is given but atmosphere.profile is not 'custom'")
+            if not self.layers:
+                raise ValueError("atmosphere.profile = 'custom' needs at least one [[atmosphere.layers]]")
+            if self.wind_direction_deg != 0.0:
+                raise ValueError("atmosphere.wind_direction_deg does not apply to the 'custom' profile: give each "
+                                 "layer's direction_deg")
+            return self
         dirs, layers = self.wind_direction_deg, PROFILE_LAYERS[self.profile]
         if isinstance(dirs, list) and len(dirs) not in (1, layers):
             raise ValueError(f"atmosphere.wind_direction_deg has {len(dirs)} values but the '{self.profile}' "

@@ -1,0 +1,208 @@
+"""The sky measured from POL telemetry (``pwfc sky``): its frozen-flow layers, their share of the
+controllable power, and r0.
+
+- **Layers and frozen share**: :func:`pipelines.frozen_flow.find_frozen_flow`, Poyneer, van Dam
+  & Veran 2009's method (the temporal PSD of each spatial Fourier mode of the POL, peaks at
+  ``f = -k.v`` lined up across the modes). Each layer's ``power_fraction`` is the share of the
+  controllable power in its peaks; their sum, the frozen share, is what Poyneer et al. report
+  (a lower bound on the translating share, docs/SCIENCE.md).
+- **r0** (500 nm): from the variances of the POL's modal coefficients, ``a = pinv(M2C) w``, against
+  von Karman's, ``var a_i = int |H_i(k)|^2 0.023 r0^(-5/3) (k^2 + L0^-2)^(-11/6) d^2k`` with
+  ``H_i`` the Fourier transform of mode i's projection weights on the pupil
+  (``M_i W / sum M_i^2 W``, piston removed); each mode gives ``r0_i = (var a_i / var_i(r0 = 1 m))^(-3/5)``, and r0
+  is their median over ``R0_MODES`` (tip and tilt left out: the outer scale and vibrations
+  dominate them; the low orders kept: a predictor's filtered POL drops the high orders' HO gain,
+  and the PyWFS's aliasing adds to them). It needs the modes' OPD maps and M2C, which an AOT
+  file carries (``modes``, ``modes_to_commands``); without them r0 is not measured.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import PipelineInputError
+from .frozen_flow import find_frozen_flow
+
+R0_MODES = (2, 50)
+"""Modes (0-based, end excluded) whose variances give r0: after tip and tilt, the first 48 KL
+modes, all below about 4 lambda/D, where every Keck configuration of the paper runs at LO gain 1
+(choice; docs/SOURCES.md)."""
+
+PAD = 8
+"""Zero padding of the mode maps before their FFT: frequency steps of 1 / (8 D), fine enough for
+the von Karman spectrum's turnover at 1 / L0 (L0 = 20 m: 0.05 cycles/m, 4 steps)."""
+
+VON_KARMAN_CONSTANT = 0.023
+"""The phase PSD's constant, ``0.023 r0^(-5/3) (f^2 + L0^-2)^(-11/6)`` (Noll 1976; as
+``e2e.atmosphere.von_karman_psd``)."""
+
+WAVELENGTH_R0_M = 500e-9
+
+
+@dataclass
+class ModalBasis:
+    """What r0 needs from a telemetry file: the commands of each mode (actuators x modes, m of
+    command per m of mode amplitude), each mode's OPD map (modes x n x n, per unit amplitude),
+    the pupil (n x n, 0-1) and the maps' pixel (m)."""
+
+    m2c: np.ndarray
+    maps: np.ndarray
+    pupil: np.ndarray
+    pixel_m: float
+
+
+@dataclass
+class SkyEstimate:
+    layers: list[dict] = field(default_factory=list)
+    frozen_share: float = 0.0
+    r0_m: float | None = None
+    r0_per_mode_m: list[float] = field(default_factory=list)
+    r0_note: str = ""
+    detection_threshold: float = 0.0
+    resolution_hz: float = 0.0
+
+
+def von_karman_mode_variances(basis: ModalBasis, modes: np.ndarray, outer_scale_m: float,
+                              r0_m: float = 1.0) -> np.ndarray:
+    """Variance (m^2 of OPD) of the projection of von Karman turbulence (r0 at 500 nm) on each of
+    ``modes`` (module docstring)."""
+    n = basis.maps.shape[1]
+    size = PAD * n
+    k = np.fft.fftfreq(size, basis.pixel_m)
+    k2 = k[:, None] ** 2 + k[None, :] ** 2
+    psd = VON_KARMAN_CONSTANT * r0_m ** (-5 / 3) * (k2 + outer_scale_m ** -2) ** (-11 / 6)  # rad^2 m^2
+    dk2 = (1.0 / (size * basis.pixel_m)) ** 2
+    w = np.asarray(basis.pupil, dtype=float)
+    out = []
+    for i in modes:
+        m = np.asarray(basis.maps[i], dtype=float)
+        weights = m * w / np.sum(m * m * w)
+        weights -= w * (weights.sum() / w.sum())  # piston removed: no sensor sees it (and it is infinite for L0 -> inf)
+        h = np.fft.fft2(weights, s=(size, size))
+        out.append(np.sum(np.abs(h) ** 2 * psd) * dk2)
+    return np.array(out) * (WAVELENGTH_R0_M / (2 * np.pi)) ** 2
+
+
+def modal_r0(pol_m: np.ndarray, basis: ModalBasis, outer_scale_m: float,
+             modes: tuple[int, int] = R0_MODES) -> tuple[float, np.ndarray]:
+    """(r0 in m at 500 nm, each mode's r0) from the POL's modal variances (module docstring)."""
+    lo, hi = modes[0], min(modes[1], basis.m2c.shape[1])
+    if hi <= lo:
+        raise PipelineInputError(f"the modal basis has {basis.m2c.shape[1]} modes: r0 needs modes {lo} and on.")
+    coeffs = np.linalg.lstsq(basis.m2c.astype(np.float64), (pol_m - pol_m.mean(axis=0)).T.astype(np.float64),
+                             rcond=None)[0]  # (modes, frames), m of mode amplitude
+    measured = np.var(coeffs[lo:hi], axis=1)
+    theory = von_karman_mode_variances(basis, np.arange(lo, hi), outer_scale_m)
+    r0_each = (measured / theory) ** (-3 / 5)
+    # a mode the POL does not hold (beyond the controlled ones, or at HO gain 0 in a filtered POL)
+    # has almost no variance, so an r0 orders of magnitude too large: left out of the median
+    held = r0_each < 3 * np.percentile(r0_each, 25)
+    return float(np.median(r0_each[held])), r0_each
+
+
+def estimate_sky(pol, basis: ModalBasis | None = None, outer_scale_m: float = 20.0,
+                 segment_frames: int = 2048, seed: int = 0) -> SkyEstimate:
+    """The sky of ``pol`` (:class:`pipelines.pol_input.PolTelemetry`, every loop frame): layers,
+    frozen share, and r0 where ``basis`` is given (module docstring)."""
+    if pol.decimation != 1:
+        raise PipelineInputError(f"The POL of {pol.path} keeps one frame in {pol.decimation}: the wind peaks need "
+                                 "every loop frame.")
+    found = find_frozen_flow(pol.pol_m, pol.actuator_ij, pol.actuators_across, pol.pitch_m, pol.frame_rate_hz,
+                             segment_frames, seed=seed)
+    layers = [{"speed_mps": round(lay["speed_mps"], 2), "direction_deg": round(lay["direction_deg"], 1),
+               "vx_mps": round(lay["vx_mps"], 2), "vy_mps": round(lay["vy_mps"], 2),
+               "power_fraction": round(lay["power_fraction"], 4)} for lay in found.layers]
+    est = SkyEstimate(layers, round(found.share, 4), detection_threshold=found.null_score,
+                      resolution_hz=found.resolution_hz)
+    if basis is None:
+        est.r0_note = "not measured: the telemetry carries no modal basis (an AOT file's modes and modes_to_commands)"
+    else:
+        r0, each = modal_r0(pol.pol_m, basis, outer_scale_m)
+        est.r0_m, est.r0_per_mode_m = round(r0, 4), [round(float(x), 4) for x in each]
+        est.r0_note = (f"median over modes {R0_MODES[0]}-{min(R0_MODES[1], basis.m2c.shape[1]) - 1} of the POL's "
+                       f"modal variances against von Karman's (L0 = {outer_scale_m:g} m)")
+    return est
+
+
+def atmosphere_toml(est: SkyEstimate, outer_scale_m: float, source: str) -> str:
+    """An ``[atmosphere]`` section pwfc configs accept: the ``"custom"`` profile of the layers
+    found, their Cn2 shares in proportion to their power in the wind peaks (the model gives the
+    power not found in peaks to the same layers, where the default evolution boils it), r0."""
+    if not est.layers:
+        raise PipelineInputError(f"no frozen-flow layer stands above the noise in {source}: there is no "
+                                 "[atmosphere] section to write (record longer, or the sky boils too fast).")
+    total = sum(lay["power_fraction"] for lay in est.layers)
+    lines = [f"# written by pwfc sky from {source}",
+             f"# frozen share measured: {est.frozen_share:.3f} of the controllable power in {len(est.layers)} "
+             "wind peak(s)", "[atmosphere]", 'profile = "custom"']
+    if est.r0_m is not None:
+        lines.append(f"r0_m = {est.r0_m:.4f}                  # {est.r0_note}")
+    else:
+        lines.append(f"# r0_m {est.r0_note}")
+    lines.append(f"outer_scale_m = {outer_scale_m:g}")
+    for lay in est.layers:
+        lines += ["[[atmosphere.layers]]", f"cn2_fraction = {lay['power_fraction'] / total:.4f}",
+                  f"speed_mps = {lay['speed_mps']:.2f}", f"direction_deg = {lay['direction_deg']:.1f}"]
+    return "\n".join(lines) + "\n"
+
+
+def sky_figure(est: SkyEstimate, stem) -> None:
+    """The layers found: each wind vector (m/s) in the plane of the DM grid, its marker's area in
+    proportion to its share of the controllable power."""
+    from . import figures
+
+    fig = figures.new_figure(5.5, 5.0)
+    ax = fig.add_subplot()
+    top = max([20.0] + [1.2 * lay["speed_mps"] for lay in est.layers])
+    for i, lay in enumerate(est.layers):
+        ax.annotate("", (lay["vx_mps"], lay["vy_mps"]), (0, 0), arrowprops=dict(arrowstyle="->", color=f"C{i}"))
+        ax.scatter([lay["vx_mps"]], [lay["vy_mps"]], s=4000 * lay["power_fraction"], color=f"C{i}", alpha=0.5,
+                   label=f"{lay['speed_mps']:.1f} m/s, {lay['direction_deg']:.0f} deg: {lay['power_fraction']:.1%}")
+    ax.set_xlim(-top, top)
+    ax.set_ylim(-top, top)
+    ax.set_aspect("equal")
+    ax.axhline(0, color="0.8", lw=0.5)
+    ax.axvline(0, color="0.8", lw=0.5)
+    ax.set_xlabel("v_x [m/s] (along the DM grid's columns)")
+    ax.set_ylabel("v_y [m/s] (along its rows)")
+    ax.set_title(f"Frozen-flow layers in the POL: {est.frozen_share:.1%} of the power"
+                 + (f", r0 = {est.r0_m * 100:.1f} cm" if est.r0_m else ""))
+    if est.layers:
+        ax.legend(fontsize="small", loc="upper left")
+    figures.save(fig, stem)
+
+
+def measure_sky(telemetry, out=None, frame_rate_hz: float | None = None, actuators=None, units: str | None = None,
+                outer_scale_m: float = 20.0, overwrite: bool = False, labels: dict | None = None) -> SkyEstimate:
+    """The sky of recorded POL telemetry, as ``pwfc sky``: frozen-flow layers, frozen share, r0
+    (module docstring). ``telemetry`` and the reader's options as :func:`pipelines.pol_input.read_pol`;
+    with ``out`` (a folder: new, empty, or with ``overwrite`` its own) also ``sky.json``,
+    ``atmosphere.toml`` (where a layer is found) and the figure ``sky.png``/``.pdf``."""
+    from .io import write_json
+    from .outputs import API, OutputFolder
+    from .pol_input import read_modal_basis, read_pol
+
+    if not (np.isfinite(outer_scale_m) and 0 < outer_scale_m <= 1e4):
+        raise PipelineInputError(f"the outer scale must be in (0, 10000] m, not {outer_scale_m!r}.")
+    pol = read_pol(telemetry, frame_rate_hz, actuators, units, min_frames=4 * 2048)
+    basis = read_modal_basis(telemetry) if pol.kind == "aot" else None
+    folder = OutputFolder(out, "sky", overwrite=overwrite, labels=labels or API) if out is not None else None
+    if folder is not None:
+        folder.check()
+    est = estimate_sky(pol, basis, outer_scale_m)
+    if folder is not None:
+        from dataclasses import asdict
+        from pathlib import Path
+
+        from .io import atomic_path
+
+        with folder.writing():
+            write_json(folder.root / "sky.json", {**asdict(est), "telemetry": str(telemetry),
+                                                  "frames": pol.n_frames, "frame_rate_hz": pol.frame_rate_hz,
+                                                  "outer_scale_m": outer_scale_m})
+            if est.layers:
+                with atomic_path(folder.root / "atmosphere.toml") as tmp:
+                    Path(tmp).write_text(atmosphere_toml(est, outer_scale_m, str(telemetry)))
+            sky_figure(est, folder.root / "sky")
+    return est
