@@ -3,6 +3,7 @@ and its gains on simulated skies beside the closed loop's. Prints ONE JSON objec
 
     python bench/offline_predict.py timing [--frames 60000] [--repeats 3]
     python bench/offline_predict.py skies [--seconds 35] [--out DIR]
+    python bench/offline_predict.py layers [--seconds 12]
 
 ``timing``: a POL array of ``--frames`` frames x the 349 Keck actuators (two frozen-flow layers
 plus noise, as ``bench/predictors.py``), EOF of order 10 trained on the first half. Ours: the API
@@ -11,6 +12,9 @@ jackknife, PSDs; no figure). Reference, warmed up and timed in the same run: the
 ``k2ao_compute_filter.py`` way, the explicit history matrix D (frames x order 349), ``P D^T (D
 D^T + alpha I)^-1`` solved once, the test frames' D times the filter, and the two RMS errors
 (no bands, no intervals). Medians over ``--repeats``.
+
+Also ``pwfc sky`` (``pipelines.measure_sky``) on the first 10 s of the same POL (no reference:
+the wind-peak search is ours; ``e2e.frozen_share`` calls the same function).
 
 ``skies``: the quickstart system (``configs/quickstart.toml``), on its default sky and on pure
 frozen flow (``atmosphere.frozen_fraction = 1``), ``--seconds`` s each, same seed: an integrator
@@ -90,7 +94,23 @@ def timing(args) -> dict:
             t0 = time.perf_counter()
             hold, pred = reference()
             t_ref.append(time.perf_counter() - t0)
-    return {"frames": args.frames, "actuators": len(ij), "order": 10, "train_frames": n_train,
+        sky_pol = pol_m[:10000]
+        np.save(Path(tmp) / "sky.npy", sky_pol)
+        from pipelines.sky_estimate import measure_sky
+
+        def sky():
+            return measure_sky(Path(tmp) / "sky.npy", None, 1000.0, Path(tmp) / "ij.npy", "m")
+
+        sky()
+        t_sky = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            est = sky()
+            t_sky.append(time.perf_counter() - t0)
+    return {"sky_10s_s": {"min": min(t_sky), "median": float(np.median(t_sky)), "max": max(t_sky)},
+            "sky_layers_found": len(est.layers),  # its layers move 0.2-0.4 actuators a frame, 120-240 m/s at
+            # 1 kHz, beyond the search's 80 m/s: a timing, not a test (tests/test_sky_estimate.py tests)
+            "frames": args.frames, "actuators": len(ij), "order": 10, "train_frames": n_train,
             "ours_s": {"min": min(t_ours), "median": float(np.median(t_ours)), "max": max(t_ours)},
             "reference_s": {"min": min(t_ref), "median": float(np.median(t_ref)), "max": max(t_ref)},
             "ratio_median": float(np.median(t_ref) / np.median(t_ours)),
@@ -133,18 +153,53 @@ def skies(args) -> dict:
     return result
 
 
+def layers(args) -> dict:
+    """``pwfc sky`` on simulated AOT files of known skies (full-size system, 12 modulation points):
+    two pure frozen-flow layers (tests/test_sky_estimate.py's), and KAON 303's seven on the
+    default sky; true against estimated."""
+    import e2e
+    from e2e.atmosphere import layer_specs
+    from e2e.config import config_from_dict
+    from pipelines.sky_estimate import measure_sky
+
+    two = [{"cn2_fraction": 0.6, "speed_mps": 12.0, "direction_deg": 40.0},
+           {"cn2_fraction": 0.4, "speed_mps": 25.0, "direction_deg": 200.0}]
+    skies_ = {"two_frozen_layers": {"profile": "custom", "layers": two, "frozen_fraction": 1.0, "r0_m": 0.16},
+              "kaon303_default": {"r0_m": 0.16}}
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, atm in skies_.items():
+            cfg = config_from_dict({"seed": 5, "atmosphere": atm, "wfs": {"modulation_steps": 12},
+                                    "controller": {"ho_gain": 1.0}})
+            run = e2e.simulate(cfg, args.seconds, slopes=True)
+            path = Path(tmp) / f"{name}.fits"
+            run.write_aot(path)
+            t0 = time.perf_counter()
+            est = measure_sky(path)
+            out[name] = {"true_layers": [{"speed_mps": lay.speed_mps, "direction_deg": lay.direction_deg,
+                                          "cn2_fraction": lay.cn2_fraction} for lay in layer_specs(cfg.atmosphere)],
+                         "true_r0_m": 0.16, "frozen_share_configured": cfg.atmosphere.frozen_fraction,
+                         "estimated_layers": est.layers, "estimated_frozen_share": est.frozen_share,
+                         "estimated_r0_m": est.r0_m, "sky_seconds": time.perf_counter() - t0,
+                         "loop_frozen_share_measured": run.summary.get("frozen_share_measured")}
+    out["seconds"] = args.seconds
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="what", required=True)
     p = sub.add_parser("timing")
     p.add_argument("--frames", type=int, default=60000)
     p.add_argument("--repeats", type=int, default=3)
+    p = sub.add_parser("layers")
+    p.add_argument("--seconds", type=float, default=12.0)
     p = sub.add_parser("skies")
     p.add_argument("--seconds", type=float, default=35.0)
     p.add_argument("--out", default=None)
     args = parser.parse_args()
     os.environ.setdefault("MPLBACKEND", "Agg")
-    print(json.dumps(timing(args) if args.what == "timing" else skies(args), indent=1, default=float))
+    print(json.dumps({"timing": timing, "skies": skies, "layers": layers}[args.what](args), indent=1, default=float))
 
 
 if __name__ == "__main__":

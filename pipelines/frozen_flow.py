@@ -92,19 +92,26 @@ def mode_segments(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: in
     if pol.shape[0] < 4 * segment_frames:
         raise PipelineInputError(f"the POL telemetry has {pol.shape[0]} frames: at least {4 * segment_frames} "
                                  f"(4 segments of {segment_frames}) are needed to find frozen flow.")
+    kx, ky, modes = mode_series(pol, actuator_ij, actuators_across, pitch_m)
+    hop = segment_frames // 2
+    starts = range(0, pol.shape[0] - segment_frames + 1, hop)
+    window = signal.get_window("hann", segment_frames).astype(np.float32)[:, None]
+    periodograms = np.stack([np.abs(np.fft.fft(modes[s:s + segment_frames] * window, axis=0)) ** 2
+                             for s in starts]).astype(np.float32)
+    return kx, ky, periodograms
+
+
+def mode_series(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: int, pitch_m: float):
+    """(kx, ky (modes,) cycles per m, coefficients (frames, modes) complex) of the POL's spatial
+    Fourier modes: each frame, less the mean frame, tapered (:func:`apodizer`) on the DM grid and
+    Fourier transformed; the k = 0 mode left out."""
     n = actuators_across
     maps = np.zeros((pol.shape[0], n, n), dtype=np.float32)
     maps[:, actuator_ij[:, 0], actuator_ij[:, 1]] = (pol - pol.mean(axis=0)) * apodizer(actuator_ij)
     k = np.fft.fftfreq(n, pitch_m)
     ky, kx = (a.ravel() for a in np.meshgrid(k, k, indexing="ij"))
     keep = (kx != 0) | (ky != 0)
-    modes = np.fft.fft2(maps, axes=(1, 2)).reshape(pol.shape[0], -1)[:, keep]
-    hop = segment_frames // 2
-    starts = range(0, pol.shape[0] - segment_frames + 1, hop)
-    window = signal.get_window("hann", segment_frames).astype(np.float32)[:, None]
-    periodograms = np.stack([np.abs(np.fft.fft(modes[s:s + segment_frames] * window, axis=0)) ** 2
-                             for s in starts]).astype(np.float32)
-    return kx[keep], ky[keep], periodograms
+    return kx[keep], ky[keep], np.fft.fft2(maps, axes=(1, 2)).reshape(pol.shape[0], -1)[:, keep]
 
 
 def apodizer(actuator_ij: np.ndarray) -> np.ndarray:
