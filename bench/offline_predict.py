@@ -4,6 +4,7 @@ and its gains on simulated skies beside the closed loop's. Prints ONE JSON objec
     python bench/offline_predict.py timing [--frames 60000] [--repeats 3]
     python bench/offline_predict.py skies [--seconds 35] [--out DIR]
     python bench/offline_predict.py layers [--seconds 12]
+    python bench/offline_predict.py resim [--seconds 35]
 
 ``timing``: a POL array of ``--frames`` frames x the 349 Keck actuators (two frozen-flow layers
 plus noise, as ``bench/predictors.py``), EOF of order 10 trained on the first half. Ours: the API
@@ -186,6 +187,40 @@ def layers(args) -> dict:
     return out
 
 
+def resim(args) -> dict:
+    """The loop from telemetry to a simulated sky, closed: the quickstart's sky (its first replica)
+    run for ``--seconds`` s as an AOT file; ``pwfc sky`` on it; the quickstart re-run with the
+    measured ``[atmosphere]`` (the same seed, the default boiling); ``pwfc predict`` on both, with
+    the quickstart's predictor."""
+    import e2e
+    from e2e.config import config_from_dict
+    from e2e.config.base import read_toml
+    from e2e.config.campaign import load_campaign
+    from pipelines.sky_estimate import measure_sky
+
+    qs = ROOT / "configs" / "quickstart.toml"
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        cfg = load_campaign(qs).datasets[0].config
+        e2e.simulate(cfg, args.seconds, slopes=True).write_aot(tmp / "original.fits")
+        sky = measure_sky(tmp / "original.fits", tmp / "sky")
+        measured = read_toml(tmp / "sky" / "atmosphere.toml")["atmosphere"]
+        data = cfg.model_dump(exclude_none=True)
+        data["atmosphere"] = {**{k: v for k, v in data["atmosphere"].items()
+                                 if k not in ("profile", "wind_direction_deg", "r0_m", "layers", "wind_speed_scale",
+                                              "outer_scale_m")}, **measured}
+        again = config_from_dict(data)
+        e2e.simulate(again, args.seconds).telemetry.write(tmp / "resimulated.fits")
+        for name in ("original", "resimulated"):
+            s = e2e.predict(tmp / f"{name}.fits", None, qs).summary
+            out[name] = {k: s[k] for k in ("gain", "gain_lo", "gain_hi", "rms_hold_nm", "rms_pred_nm")}
+        out["measured_atmosphere"] = measured
+        out["sky"] = {"layers": sky.layers, "frozen_share": sky.frozen_share, "r0_m": sky.r0_m}
+    out["seconds"] = args.seconds
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="what", required=True)
@@ -194,12 +229,14 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p = sub.add_parser("layers")
     p.add_argument("--seconds", type=float, default=12.0)
+    p = sub.add_parser("resim")
+    p.add_argument("--seconds", type=float, default=35.0)
     p = sub.add_parser("skies")
     p.add_argument("--seconds", type=float, default=35.0)
     p.add_argument("--out", default=None)
     args = parser.parse_args()
     os.environ.setdefault("MPLBACKEND", "Agg")
-    print(json.dumps({"timing": timing, "skies": skies, "layers": layers}[args.what](args), indent=1, default=float))
+    print(json.dumps({"timing": timing, "skies": skies, "layers": layers, "resim": resim}[args.what](args), indent=1, default=float))
 
 
 if __name__ == "__main__":

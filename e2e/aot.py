@@ -11,7 +11,8 @@ commands), the slopes in the PyWFS's own normalised units:
   grid centre, x along the grid's columns), the stroke;
 - ``ControlLoop``: ``commands`` (the DM commands applied), ``residual_commands`` (the command
   error ``-CM [S - S_ref]`` the integrator adds, so that ``commands(t) = leak commands(t - 1) +
-  gain residual_commands(t)``, the AOT time filter ``[gain] / [1, -leak]``), the frame rate, the
+  gain residual_commands(t)``, the AOT time filter ``[gain] / [1, -leak]``: the integrator's; after
+  a ``--predictor`` swap the commands follow the predictor's law, Eq. 8), the frame rate, the
   delay (frames), the control matrix (m per slope unit), the zonal interaction matrix (slope
   units per m of each actuator) and the modal matrices (modes to commands, measurements to
   modes: the calibration's M2C and reconstructor), with the modes' OPD maps on the pupil grid;
@@ -26,7 +27,6 @@ commands), the slopes in the PyWFS's own normalised units:
 """
 from __future__ import annotations
 
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -120,9 +120,8 @@ def aot_system(telemetry, system, cfg, summary: dict):
         modes_to_commands=_image(aotpy, "modes to commands", cal.m2c * m_per_v * 1e9, "m per m"),
         measurements_to_modes=_image(aotpy, "measurements to modes",
                                      (cal.reconstructor * 1e-9).reshape(cal.num_modes, 2, n_sub), "m"))
-    start = datetime.now(timezone.utc)
-    aos = aotpy.AOSystem(
-        ao_mode="SCAO", name="pwfc Keck II PyWFS simulation", date_beginning=start,
+    aos = aotpy.AOSystem(  # no date: the same run writes the same file, byte for byte
+        ao_mode="SCAO", name="pwfc Keck II PyWFS simulation",
         strehl_ratio=float(summary.get("strehl_h_median", np.nan)), strehl_wavelength=1.63e-6,
         config=f"pwfc {summary.get('pwfc_version', '')}; controller {summary.get('controller')}; seed {cfg.seed}",
         main_telescope=telescope, sources=[star], wavefront_sensors=[wfs], wavefront_correctors=[dm], loops=[loop],

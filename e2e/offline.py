@@ -44,6 +44,7 @@ KECK_DIAMETER_M = 10.95
 ``e2e.telescope``)."""
 
 MIN_TEST_FRAMES = 200
+"""Fewer test frames are refused (choice: 10 per block of the jackknife at the least)."""
 
 
 @dataclass

@@ -66,6 +66,16 @@ def test_aotpy_reads_and_checks_what_we_write(aot_run):
     assert atm.layers_relative_weight.data.sum() == pytest.approx(1.0, rel=1e-6)
 
 
+def test_the_same_run_writes_the_same_file(aot_run, tmp_path):
+    run, folder = aot_run
+    run.write_aot(tmp_path / "again.fits")
+    assert (tmp_path / "again.fits").read_bytes() == (folder / "run.fits").read_bytes()
+    from e2e.errors import FolderError
+
+    with pytest.raises(FolderError, match="exists"):
+        run.write_aot(tmp_path / "again.fits")  # never over a file
+
+
 def test_the_aot_pol_is_telemetry_fits_pol_and_rebuilds_from_the_commands(aot_run):
     run, folder = aot_run
     a, b = read_pol(folder / "run.fits"), read_pol(folder / "telemetry.fits")
