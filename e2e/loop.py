@@ -93,6 +93,7 @@ class ClosedLoop:
         self.pol_full_v = np.zeros(m, np.float32)
         self.command_v = np.zeros(m, np.float32)
         self.turbulence_v = np.zeros(m, np.float32)
+        self.slopes = np.zeros(len(self._s_ref), np.float32)  # the last frame's raw WFS slopes
         self.last = {}
 
     def set_command_matrix(self, cm: np.ndarray) -> None:
