@@ -154,6 +154,18 @@ def read_layout(path) -> tuple[np.ndarray, int]:
     return layout_from_mask(data, path)
 
 
+def check_contiguous(time_s: np.ndarray, frame_rate_hz: float, path) -> None:
+    """Refuse telemetry whose frames are not one stretch of the loop: ``pwfc observe`` keeps only
+    the AO segments of each science frame, seconds apart, and a predictor's history across a jump
+    would mix two skies."""
+    steps = np.diff(time_s) * frame_rate_hz
+    if len(steps) and np.any(np.abs(steps - 1.0) > 0.5):
+        first = int(np.argmax(np.abs(steps - 1.0) > 0.5))
+        raise PipelineInputError(f"The telemetry {path} is not one stretch of the loop: its frames jump by "
+                                 f"{steps[first]:.1f} frames after frame {first} (pwfc observe keeps only each "
+                                 "science frame's AO segments); use the telemetry of pwfc simulate.")
+
+
 # --------------------------------------------------------------------------------------------
 # POL rebuilt from commands
 
@@ -284,6 +296,8 @@ def read_pwfc_telemetry(path, hdul, min_frames: int = 2, actuators=None) -> PolT
     else:
         raise PipelineInputError(f"The telemetry {path} has no ACTUATORS table (written before pwfc 0.x): give the "
                                  "actuator layout.")
+    if "STREAMS" in hdul and "time_s" in hdul["STREAMS"].columns.names:
+        check_contiguous(np.asarray(hdul["STREAMS"].data["time_s"], dtype=float), rate, path)
     v2m = float(header.get("V2OPD", KECK_VOLTS_TO_OPD_UM)) * 1e-6
     pol = check_pol(np.asarray(hdul["POL"].data), len(ij), path, min_frames) * np.float32(v2m)
     lag = float(header["POLLAG"]) if "POLLAG" in header else None

@@ -155,6 +155,7 @@ def test_we_read_what_aotpy_writes(tmp_path):
     ("aot_no_rate", "no usable loop frame rate"),
     ("aot_no_delay", "no loop delay"),
     ("telemetry_no_pol", "holds no POL"),
+    ("telemetry_segments", "not one stretch of the loop"),
 ])
 def test_a_bad_pol_file_is_one_sentence(case, message, tmp_path):
     rng = np.random.default_rng(2)
@@ -187,6 +188,17 @@ def test_a_bad_pol_file_is_one_sentence(case, message, tmp_path):
         path = tmp_path / "telemetry.fits"
         fits.HDUList([fits.PrimaryHDU(), fits.BinTableHDU.from_columns(
             [fits.Column(name="time_s", format="D", array=np.arange(3.0))], name="STREAMS")]).writeto(path)
+    elif case == "telemetry_segments":  # as pwfc observe writes it: 100-frame segments, 27 s apart
+        path = tmp_path / "telemetry.fits"
+        time_s = np.concatenate([np.arange(100) / 1000, 27 + np.arange(100) / 1000])
+        primary = fits.PrimaryHDU()
+        primary.header["FRAMERAT"] = 1000.0
+        fits.HDUList([primary, fits.BinTableHDU.from_columns(
+            [fits.Column(name="time_s", format="D", array=time_s)], name="STREAMS"),
+            fits.ImageHDU(np.zeros((200, 12), np.float32), name="POL"),
+            fits.BinTableHDU.from_columns([fits.Column(name="ROW", format="I", array=layout[:, 0]),
+                                           fits.Column(name="COL", format="I", array=layout[:, 1])],
+                                          name="ACTUATORS")]).writeto(path)
     with pytest.raises(PipelineInputError, match=message) as info:
         read_pol(path, **kwargs)
     text = str(info.value)
