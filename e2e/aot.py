@@ -131,7 +131,8 @@ def aot_system(telemetry, system, cfg, summary: dict):
 
 def pol_hdu(telemetry, cfg, pol_lag_frames: float):
     """The ``PWFC_POL`` binary table: one row per saved frame, its column ``POL`` the actuators'
-    pseudo-open-loop commands (m of OPD); the header gives the frame rate, the decimation, the
+    pseudo-open-loop commands (m of OPD) as the predictor learns from them, ``POL_FULL`` the
+    unbiased POL (every calibrated mode at unit gain: the turbulence as the WFS sees it); the header gives the frame rate, the decimation, the
     DM grid (``ACTACROS``, ``PITCHM``) and the POL's lag, so that a reader needs nothing else.
 
     A table, not an image: ``aotpy`` 3.2.1's reader fails on an image HDU that no AOT field
@@ -139,9 +140,11 @@ def pol_hdu(telemetry, cfg, pol_lag_frames: float):
     not know as an extra HDU, with a warning."""
     from astropy.io import fits
 
-    pol_m = (telemetry.vectors["POL"] * cfg.dm.volts_to_opd_um * 1e-6).astype(np.float32)
-    hdu = fits.BinTableHDU.from_columns(
-        [fits.Column(name="POL", format=f"{pol_m.shape[1]}E", unit="m", array=pol_m)], name=POL_HDU)
+    m_per_v = cfg.dm.volts_to_opd_um * 1e-6
+    columns = [fits.Column(name=name, format=f"{telemetry.n_actuators}E", unit="m",
+                           array=(telemetry.vectors[stream] * m_per_v).astype(np.float32))
+               for name, stream in (("POL", "POL"), ("POL_FULL", "POL_FULL")) if stream in telemetry.vectors]
+    hdu = fits.BinTableHDU.from_columns(columns, name=POL_HDU)
     hdu.header["DECIMATE"] = (telemetry.decimation, "frame step between rows")
     hdu.header["FRAMERAT"] = (cfg.wfs.frame_rate_hz, "loop frame rate (Hz)")
     hdu.header["ACTACROS"] = (cfg.dm.actuators_across, "actuators across the DM grid")
@@ -150,14 +153,18 @@ def pol_hdu(telemetry, cfg, pol_lag_frames: float):
     return hdu
 
 
-def actuators_hdu(actuator_ij: np.ndarray):
+def actuators_hdu(actuator_ij: np.ndarray, lit: np.ndarray):
     """The ``PWFC_ACTUATORS`` binary table: the grid row and column of each controlled actuator,
-    in the order of the POL's and the commands' columns."""
+    in the order of the POL's and the commands' columns, and ``LIT``: whether the pupil lights it
+    (``e2e.frozen_share.illuminated_actuators``: elsewhere its POL is the reconstruction's
+    extrapolation)."""
     from astropy.io import fits
 
     ij = np.asarray(actuator_ij, dtype=np.int16)
     return fits.BinTableHDU.from_columns([fits.Column(name="ROW", format="I", array=ij[:, 0]),
-                                          fits.Column(name="COL", format="I", array=ij[:, 1])], name=ACTUATORS_HDU)
+                                          fits.Column(name="COL", format="I", array=ij[:, 1]),
+                                          fits.Column(name="LIT", format="L", array=np.asarray(lit, bool))],
+                                         name=ACTUATORS_HDU)
 
 
 def write_aot(path: str | Path, telemetry, system, cfg, summary: dict, pol_lag_frames: float) -> Path:
@@ -167,7 +174,9 @@ def write_aot(path: str | Path, telemetry, system, cfg, summary: dict, pol_lag_f
 
     hdul = AOTFITSWriter(aot_system(telemetry, system, cfg, summary)).get_hdulist()
     hdul.append(pol_hdu(telemetry, cfg, pol_lag_frames))
-    hdul.append(actuators_hdu(system.dm.actuator_ij))
+    from .frozen_share import illuminated_actuators
+
+    hdul.append(actuators_hdu(system.dm.actuator_ij, illuminated_actuators(system.dm.influence, system.aperture)))
     with atomic_path(path) as tmp:
         hdul.writeto(tmp, overwrite=True)
     return Path(path)

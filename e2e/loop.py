@@ -212,7 +212,7 @@ class ClosedLoop:
             self.step()
             if telemetry is not None:
                 telemetry.record(telemetry.filled, self.residual_v, self.pol_v, self.command_v, self.slopes,
-                                 seeing_arcsec=seeing_arcsec(self.last["r0_m"]), **self.last)
+                                 self.pol_full_v, seeing_arcsec=seeing_arcsec(self.last["r0_m"]), **self.last)
             if on_frame is not None:
                 on_frame(self)
             if progress is not None:

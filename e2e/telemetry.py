@@ -39,19 +39,21 @@ class Telemetry:
     """Grid row and column of each controlled actuator (the vectors' column order), written as the
     table HDU ``ACTUATORS``."""
     slopes_width: int = 0
-    """Slopes per frame to keep as the vector stream ``SLOPES`` (raw, before S_ref is removed), for an
-    AOT file (``e2e.aot``); 0: none. They are not written to ``telemetry.fits``."""
+    """Slopes per frame to keep as the vector stream ``SLOPES`` (raw, before S_ref is removed), with
+    the unbiased POL ``POL_FULL`` (every calibrated mode at unit gain, ``ClosedLoop.pol_full_v``),
+    for an AOT file (``e2e.aot``); 0: none. Neither is written to ``telemetry.fits``."""
 
     def __post_init__(self):
         self.scalars = {k: np.zeros(self.n_frames, dtype=v[1]) for k, v in SCALAR_STREAMS.items()}
         n_vec = -(-self.n_frames // self.decimation) if self.save_vectors else 0
         self.vectors = {k: np.zeros((n_vec, self.n_actuators), dtype=np.float32) for k in VECTOR_STREAMS}
-        if self.slopes_width and self.save_vectors:
+        if self.slopes_width and self.save_vectors:  # for an AOT file: the slopes and the unbiased POL
             self.vectors["SLOPES"] = np.zeros((n_vec, self.slopes_width), dtype=np.float32)
+            self.vectors["POL_FULL"] = np.zeros((n_vec, self.n_actuators), dtype=np.float32)
         self.filled = 0
 
     def record(self, k: int, cl_filt_v: np.ndarray, pol_v: np.ndarray, dm_v: np.ndarray,
-               slopes: np.ndarray | None = None, **scalars) -> None:
+               slopes: np.ndarray | None = None, pol_full_v: np.ndarray | None = None, **scalars) -> None:
         for name, value in scalars.items():
             self.scalars[name][k] = value
         if self.save_vectors and k % self.decimation == 0:
@@ -61,6 +63,7 @@ class Telemetry:
             self.vectors["DM"][i] = dm_v
             if "SLOPES" in self.vectors:
                 self.vectors["SLOPES"][i] = slopes
+                self.vectors["POL_FULL"][i] = pol_full_v
         self.filled = k + 1
 
     def truncated(self, n: int) -> "Telemetry":

@@ -68,6 +68,10 @@ class PolTelemetry:
     lag_frames: float | None
     kind: str
     path: str
+    pol_full_m: np.ndarray | None = None
+    """The unbiased POL (every calibrated mode at unit gain), where the file has it (pwfc's AOT)."""
+    lit: np.ndarray | None = None
+    """Mask of the actuators the pupil lights, where the file says (pwfc's AOT)."""
 
     @property
     def n_frames(self) -> int:
@@ -232,9 +236,14 @@ def read_aot(path, min_frames: int = 2) -> PolTelemetry:
         loop = loops[0]
         rate = _rate(loop.framerate, path, "loop frame rate (AOT_LOOPS FRAMERATE)")
         ij, across, pitch = _aot_layout(hdul, loop, path)
+        pol_full, lit = None, None
+        if "PWFC_ACTUATORS" in hdul and "LIT" in hdul["PWFC_ACTUATORS"].columns.names:
+            lit = np.asarray(hdul["PWFC_ACTUATORS"].data["LIT"], dtype=bool)
         if "PWFC_POL" in hdul:
             table = hdul["PWFC_POL"]
             pol = np.asarray(table.data["POL"]) if table.data is not None else np.zeros((0, len(ij)))
+            if table.data is not None and "POL_FULL" in table.columns.names:
+                pol_full = check_pol(np.asarray(table.data["POL_FULL"]), len(ij), path, min_frames)
             decimation = int(table.header.get("DECIMATE", 1))
             lag = float(table.header["POLLAG"]) if "POLLAG" in table.header else None
         else:
@@ -249,7 +258,7 @@ def read_aot(path, min_frames: int = 2) -> PolTelemetry:
                                          f"{errors.shape}: they must be the same frames x actuators.")
             pol, decimation, lag = pol_from_commands(commands, errors, float(loop.delay)), 1, float(loop.delay)
     pol = check_pol(pol, len(ij), path, min_frames)
-    return PolTelemetry(pol, rate / decimation, decimation, ij, across, pitch, lag, "aot", str(path))
+    return PolTelemetry(pol, rate / decimation, decimation, ij, across, pitch, lag, "aot", str(path), pol_full, lit)
 
 
 def read_modal_basis(path):

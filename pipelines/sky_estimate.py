@@ -1,6 +1,11 @@
 """The sky measured from POL telemetry (``pwfc sky``): its frozen-flow layers, their share of the
 controllable power, and r0.
 
+- **Which POL**: the unbiased one (every calibrated mode at unit gain) where the file carries it
+  (pwfc's AOT files: ``POL_FULL``), on the actuators the pupil lights where it says which, as
+  ``e2e.frozen_share`` measures the loop's own; else the POL as recorded. A filtered POL (the
+  paper's, the predictor's modal gains: HO gain 0 leaves the high orders out) hides the wind
+  peaks of the modes it filters and biases their variances.
 - **Layers and frozen share**: :func:`pipelines.frozen_flow.find_frozen_flow`, Poyneer, van Dam
   & Veran 2009's method (the temporal PSD of each spatial Fourier mode of the POL, peaks at
   ``f = -k.v`` lined up across the modes). Each layer's ``power_fraction`` is the share of the
@@ -12,7 +17,9 @@ controllable power, and r0.
   (``M_i W / sum M_i^2 W``, piston removed); each mode gives ``r0_i = (var a_i / var_i(r0 = 1 m))^(-3/5)``, and r0
   is their median over ``R0_MODES`` (tip and tilt left out: the outer scale and vibrations
   dominate them; the low orders kept: a predictor's filtered POL drops the high orders' HO gain,
-  and the PyWFS's aliasing adds to them). It needs the modes' OPD maps and M2C, which an AOT
+  and the PyWFS's aliasing adds to them), on the POL as recorded, not the unbiased one: a mode
+  the loop does not control is measured in open loop, where the PyWFS's optical gain is below 1
+  (on the tiny system, the uncontrolled modes' r0 come out 10-30 % high). It needs the modes' OPD maps and M2C, which an AOT
   file carries (``modes``, ``modes_to_commands``); without them r0 is not measured.
 """
 from __future__ import annotations
@@ -108,8 +115,10 @@ def estimate_sky(pol, basis: ModalBasis | None = None, outer_scale_m: float = 20
     if pol.decimation != 1:
         raise PipelineInputError(f"The POL of {pol.path} keeps one frame in {pol.decimation}: the wind peaks need "
                                  "every loop frame.")
-    found = find_frozen_flow(pol.pol_m, pol.actuator_ij, pol.actuators_across, pol.pitch_m, pol.frame_rate_hz,
-                             segment_frames, seed=seed)
+    series = pol.pol_full_m if pol.pol_full_m is not None else pol.pol_m
+    lit = pol.lit if pol.lit is not None and pol.lit.sum() >= 4 else np.ones(len(pol.actuator_ij), bool)
+    found = find_frozen_flow(series[:, lit], pol.actuator_ij[lit], pol.actuators_across, pol.pitch_m,
+                             pol.frame_rate_hz, segment_frames, seed=seed)
     layers = [{"speed_mps": round(lay["speed_mps"], 2), "direction_deg": round(lay["direction_deg"], 1),
                "vx_mps": round(lay["vx_mps"], 2), "vy_mps": round(lay["vy_mps"], 2),
                "power_fraction": round(lay["power_fraction"], 4)} for lay in found.layers]
@@ -118,7 +127,7 @@ def estimate_sky(pol, basis: ModalBasis | None = None, outer_scale_m: float = 20
     if basis is None:
         est.r0_note = "not measured: the telemetry carries no modal basis (an AOT file's modes and modes_to_commands)"
     else:
-        r0, each = modal_r0(pol.pol_m, basis, outer_scale_m)
+        r0, each = modal_r0(pol.pol_m, basis, outer_scale_m)  # the controlled modes' POL (module docstring)
         est.r0_m, est.r0_per_mode_m = round(r0, 4), [round(float(x), 4) for x in each]
         est.r0_note = (f"median over modes {R0_MODES[0]}-{min(R0_MODES[1], basis.m2c.shape[1]) - 1} of the POL's "
                        f"modal variances against von Karman's (L0 = {outer_scale_m:g} m)")

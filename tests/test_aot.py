@@ -86,6 +86,9 @@ def test_the_aot_pol_is_telemetry_fits_pol_and_rebuilds_from_the_commands(aot_ru
     np.testing.assert_allclose(b.pol_m, run.telemetry.vectors["POL"] * 0.6e-6, rtol=1e-6)
     assert a.lag_frames == b.lag_frames == run.pol_lag_frames
     assert (a.actuators_across, a.pitch_m) == (run.config.dm.actuators_across, run.config.dm.pitch_m)
+    np.testing.assert_allclose(a.pol_full_m, run.telemetry.vectors["POL_FULL"] * 0.6e-6, rtol=1e-6)
+    assert a.lit is not None and 0 < a.lit.sum() < len(a.lit)  # the pupil lights some, not all
+    assert b.pol_full_m is None and b.lit is None
     system = _read_aotpy(folder / "run.fits")
     rebuilt = pol_from_commands(system.loops[0].commands.data, system.loops[0].residual_commands.data, a.lag_frames)
     np.testing.assert_allclose(rebuilt, a.pol_m[len(a.pol_m) - len(rebuilt):], atol=1e-6 * np.abs(a.pol_m).max())

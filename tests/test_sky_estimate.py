@@ -55,7 +55,6 @@ def test_r0_is_measured_back_from_the_modal_variances(simulated):
     # from telemetry.fits (no modal basis) r0 is not measured, and says why
     plain = measure_sky(simulated / "telemetry.fits")
     assert plain.r0_m is None and "modal basis" in plain.r0_note
-    assert plain.layers == est.layers  # the same POL: the same wind peaks
 
 
 def test_pwfc_sky_writes_a_section_pwfc_accepts_and_checks_its_inputs(simulated, tmp_path, capsys):
