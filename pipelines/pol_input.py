@@ -303,7 +303,7 @@ def read_pwfc_telemetry(path, hdul, min_frames: int = 2, actuators=None) -> PolT
         ij, across = layout_from_ij(np.stack([table["ROW"], table["COL"]], axis=1), path)
         across = int(header.get("ACTACROS", across))
     else:
-        raise PipelineInputError(f"The telemetry {path} has no ACTUATORS table (written before pwfc 0.x): give the "
+        raise PipelineInputError(f"The telemetry {path} has no ACTUATORS table (an older pwfc wrote it): give the "
                                  "actuator layout.")
     if "STREAMS" in hdul and "time_s" in hdul["STREAMS"].columns.names:
         check_contiguous(np.asarray(hdul["STREAMS"].data["time_s"], dtype=float), rate, path)

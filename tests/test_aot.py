@@ -227,8 +227,6 @@ def test_plain_arrays_in_volts_and_metres_and_a_layout_map(tmp_path):
 def test_simulate_aot_cli_writes_the_file_into_out_and_refuses_a_bad_name(tmp_path, capsys):
     from e2e.cli import main
 
-    import tomllib  # noqa: F401  (the tiny config as TOML)
-
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(_toml(tiny_dict(loop={"seconds": 0.1, "settle_s": 0.02})))
     assert main(["simulate", str(cfg), "--out", str(tmp_path / "a"), "--aot", "../escape.fits"]) == 2
