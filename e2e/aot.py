@@ -153,30 +153,20 @@ def pol_hdu(telemetry, cfg, pol_lag_frames: float):
     return hdu
 
 
-def actuators_hdu(actuator_ij: np.ndarray, lit: np.ndarray):
-    """The ``PWFC_ACTUATORS`` binary table: the grid row and column of each controlled actuator,
-    in the order of the POL's and the commands' columns, and ``LIT``: whether the pupil lights it
-    (``e2e.frozen_share.illuminated_actuators``: elsewhere its POL is the reconstruction's
-    extrapolation)."""
-    from astropy.io import fits
-
-    ij = np.asarray(actuator_ij, dtype=np.int16)
-    return fits.BinTableHDU.from_columns([fits.Column(name="ROW", format="I", array=ij[:, 0]),
-                                          fits.Column(name="COL", format="I", array=ij[:, 1]),
-                                          fits.Column(name="LIT", format="L", array=np.asarray(lit, bool))],
-                                         name=ACTUATORS_HDU)
-
-
 def write_aot(path: str | Path, telemetry, system, cfg, summary: dict, pol_lag_frames: float) -> Path:
     """Write the run as an AOT FITS file at ``path`` (atomically), with the ``PWFC_POL`` and
     ``PWFC_ACTUATORS`` extensions (module docstring)."""
     from aotpy.io.fits.writer import AOTFITSWriter
 
+    from .frozen_share import illuminated_actuators
+    from .telemetry import actuator_table
+
     hdul = AOTFITSWriter(aot_system(telemetry, system, cfg, summary)).get_hdulist()
     hdul.append(pol_hdu(telemetry, cfg, pol_lag_frames))
-    from .frozen_share import illuminated_actuators
-
-    hdul.append(actuators_hdu(system.dm.actuator_ij, illuminated_actuators(system.dm.influence, system.aperture)))
+    # LIT: the pupil lights at least half of the actuator's influence function (elsewhere its POL is
+    # the reconstruction's extrapolation)
+    hdul.append(actuator_table(system.dm.actuator_ij, ACTUATORS_HDU,
+                               illuminated_actuators(system.dm.influence, system.aperture)))
     with atomic_path(path) as tmp:
         hdul.writeto(tmp, overwrite=True)
     return Path(path)

@@ -221,6 +221,8 @@ def add_overwrite_argument(parser, command: str) -> None:
 
 
 def register(sub) -> None:
+    from pipelines.cli import add_pol_input_arguments
+
     p = sub.add_parser("validate", help="check a config; exit 0 if valid, 2 if not")
     add_config_arguments(p)
     p.set_defaults(func=cmd_validate)
@@ -239,17 +241,11 @@ def register(sub) -> None:
 
     p = sub.add_parser("predict", help="a predictor evaluated offline on recorded POL telemetry (AOT, "
                                        "telemetry.fits or a plain array)")
-    p.add_argument("telemetry", help="AOT FITS file, pwfc telemetry.fits, or a POL array (FITS or .npy, frames x "
-                                     "actuators)")
+    add_pol_input_arguments(p)
     p.add_argument("--out", required=True, help="output folder: new, empty, or (with --overwrite) its own")
     p.add_argument("--config", default=None, help="TOML config whose [predictor] is evaluated (default: EOF defaults)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one config value (repeatable), e.g. --set predictor.order=20")
-    p.add_argument("--frame-rate-hz", type=float, default=None, help="frame rate of a plain POL array (Hz)")
-    p.add_argument("--actuators", default=None, metavar="FILE",
-                   help="actuator layout of a plain POL array: (actuators, 2) grid indices or a square 0/1 map "
-                        "(.npy, .fits or text)")
-    p.add_argument("--units", choices=("volts", "m"), default=None, help="unit of a plain POL array")
     add_overwrite_argument(p, "predict")
     p.set_defaults(func=cmd_predict)
 

@@ -29,7 +29,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipelines.pol_input import KECK_VOLTS_TO_OPD_UM
+
 from .control import regressors as reg
+from .telescope import KECK_DIAMETER_M  # the spatial bands are in lambda/D of Keck's pupil
 
 BLOCKS = 20
 """Contiguous blocks of the test frames for the jackknife (choice: at 1 kHz and 30 000 test
@@ -38,10 +41,6 @@ frames, 1.5 s each, longer than the turbulence's correlation over the lag, so ne
 TEMPORAL_BANDS_HZ = (0.0, 1.0, 10.0, 30.0, 100.0, 300.0)
 """Edges of the temporal-frequency bands (Hz), the last to the Nyquist frequency (choice: the
 servo's rejection crosses 1 near 30-60 Hz at Keck's 1 kHz; docs/SCIENCE.md)."""
-
-KECK_DIAMETER_M = 10.95
-"""Spatial-frequency bands are in lambda/D of Keck's circumscribed diameter (KTN 163; as
-``e2e.telescope``)."""
 
 MIN_TEST_FRAMES = 200
 """Fewer test frames are refused (choice: 10 per block of the jackknife at the least)."""
@@ -76,7 +75,7 @@ def _fit_and_predict(ctrl, w_v: np.ndarray, n_train: int, actuator_ij: np.ndarra
     return out, time.perf_counter() - t0
 
 
-def _spatial_bins(actuator_ij: np.ndarray, across: int, pitch_m: float, diameter_m: float):
+def _spatial_bins(across: int, pitch_m: float, diameter_m: float):
     """(band index of each 2-D FFT cell of the DM grid (-1: k = 0), band edges in lambda/D)."""
     k = np.fft.fftfreq(across, pitch_m)
     kk = np.hypot(*np.meshgrid(k, k, indexing="ij")).ravel() * diameter_m  # lambda/D
@@ -119,7 +118,8 @@ def _jackknife(hold: np.ndarray, pred: np.ndarray) -> tuple[float, float, float]
     return np.exp(value), np.exp(value - sd), np.exp(value + sd)
 
 
-def evaluate(pol, ctrl, diameter_m: float = KECK_DIAMETER_M, volts_to_opd_um: float = 0.6) -> OfflineResult:
+def evaluate(pol, ctrl, diameter_m: float = KECK_DIAMETER_M,
+             volts_to_opd_um: float = KECK_VOLTS_TO_OPD_UM) -> OfflineResult:
     """Train ``ctrl`` (a predictor's ``ControllerConfig``: kind, order, lag, alpha, ...) on the
     first ``ctrl.training_frames`` frames of ``pol`` (:class:`pipelines.pol_input.PolTelemetry`,
     every loop frame), predict the rest, and compare with holding the last value (module
@@ -159,7 +159,7 @@ def evaluate(pol, ctrl, diameter_m: float = KECK_DIAMETER_M, volts_to_opd_um: fl
 
 
 def _tables(err_hold: np.ndarray, err_pred: np.ndarray, pol, diameter_m: float) -> dict:
-    band, edges = _spatial_bins(pol.actuator_ij, pol.actuators_across, pol.pitch_m, diameter_m)
+    band, edges = _spatial_bins(pol.actuators_across, pol.pitch_m, diameter_m)
     t_edges = np.array([e for e in TEMPORAL_BANDS_HZ if e < pol.frame_rate_hz / 2] + [pol.frame_rate_hz / 2 + 1e-9])
     blocks = np.array_split(np.arange(len(err_hold)), BLOCKS)
     tot, spa, tem = ([], []), ([], []), ([], [])
@@ -196,12 +196,9 @@ def _band_table(hold: np.ndarray, pred: np.ndarray, edges: np.ndarray, unit: str
 
 
 def _psds(pol_nm: np.ndarray, err_hold: np.ndarray, err_pred: np.ndarray, rate_hz: float):
-    """Welch PSDs (nm^2/Hz, one-sided, mean over actuators) of the POL and of both errors."""
-    from scipy import signal
+    """Welch PSDs (nm^2/Hz, one-sided, mean over actuators) of the POL and of both errors
+    (:func:`pipelines.telemetry.welch_psd`, as ``Run.psd``)."""
+    from pipelines.telemetry import welch_psd
 
-    nper = int(min(1024, len(pol_nm)))
-    out = []
-    for x in (pol_nm, err_hold, err_pred):
-        f, p = signal.welch(x, fs=rate_hz, nperseg=nper, axis=0)
-        out.append(p.mean(axis=1))
-    return f, out
+    curves = [welch_psd(x, rate_hz) for x in (pol_nm, err_hold, err_pred)]
+    return curves[0][0], [p for _, p in curves]

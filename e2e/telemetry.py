@@ -97,14 +97,21 @@ class Telemetry:
                 hdu.header["DECIMATE"] = (self.decimation, "frame step between rows")
                 hdus.append(hdu)
         if self.actuator_ij is not None:
-            ij = np.asarray(self.actuator_ij, dtype=np.int16)
-            hdus.append(fits.BinTableHDU.from_columns([fits.Column(name="ROW", format="I", array=ij[:, 0]),
-                                                       fits.Column(name="COL", format="I", array=ij[:, 1])],
-                                                      name="ACTUATORS"))
+            hdus.append(actuator_table(self.actuator_ij, "ACTUATORS"))
         return fits.HDUList(hdus)
 
     def write(self, path) -> None:
         atomic_write_hdul(path, self.to_hdul())
+
+
+def actuator_table(actuator_ij: np.ndarray, name: str, lit: np.ndarray | None = None) -> fits.BinTableHDU:
+    """A binary table of the grid ``ROW`` and ``COL`` of each controlled actuator (the vectors'
+    column order), and with ``lit`` a ``LIT`` column (docs/FORMATS.md)."""
+    ij = np.asarray(actuator_ij, dtype=np.int16)
+    cols = [fits.Column(name="ROW", format="I", array=ij[:, 0]), fits.Column(name="COL", format="I", array=ij[:, 1])]
+    if lit is not None:
+        cols.append(fits.Column(name="LIT", format="L", array=np.asarray(lit, bool)))
+    return fits.BinTableHDU.from_columns(cols, name=name)
 
 
 def _fits_format(dtype) -> str:

@@ -35,15 +35,22 @@ def _add_sky(subparsers) -> None:
         description="Poyneer, van Dam & Veran 2009's wind peaks in the POL's spatial Fourier modes (the layers "
                     "and the frozen share), r0 from the modal variances (AOT files with their modes); writes "
                     "sky.json, an [atmosphere] section pwfc configs accept (atmosphere.toml) and a figure.")
-    p.add_argument("telemetry", help="AOT FITS file, pwfc telemetry.fits, or a POL array (FITS or .npy, frames x "
-                                     "actuators)")
     p.add_argument("--out", required=True, help="output directory: new, empty, or (with --overwrite) its own")
-    p.add_argument("--frame-rate-hz", type=float, default=None, help="frame rate of a plain POL array (Hz)")
-    p.add_argument("--actuators", default=None, help="actuator layout of a plain POL array (see pwfc predict)")
-    p.add_argument("--units", choices=("volts", "m"), default=None, help="unit of a plain POL array")
+    add_pol_input_arguments(p)
     p.add_argument("--outer-scale-m", type=float, default=20.0, help="von Karman outer scale for r0 (m) [20]")
     _add_overwrite(p, "sky")
     p.set_defaults(func=run_sky)
+
+
+def add_pol_input_arguments(p) -> None:
+    """The options of a plain POL array (``pipelines.pol_input.read_pol``): ``pwfc predict``, ``pwfc sky``."""
+    p.add_argument("telemetry", help="AOT FITS file, pwfc telemetry.fits, or a POL array (FITS or .npy, frames x "
+                                     "actuators)")
+    p.add_argument("--frame-rate-hz", type=float, default=None, help="frame rate of a plain POL array (Hz)")
+    p.add_argument("--actuators", default=None, metavar="FILE",
+                   help="actuator layout of a plain POL array: (actuators, 2) grid indices or a square 0/1 map "
+                        "(.npy, .fits or text)")
+    p.add_argument("--units", choices=("volts", "m"), default=None, help="unit of a plain POL array")
 
 
 def run_sky(args) -> int:

@@ -36,6 +36,18 @@ KECK_PITCH_M = 0.56
 
 
 @dataclass
+class ModalBasis:
+    """What r0 needs from a telemetry file (``pipelines.sky_estimate``): the commands of each mode
+    (actuators x modes, m of command per m of mode amplitude), each mode's OPD map (modes x n x n,
+    per unit amplitude), the pupil (n x n, 0-1) and the maps' pixel (m)."""
+
+    m2c: np.ndarray
+    maps: np.ndarray
+    pupil: np.ndarray
+    pixel_m: float
+
+
+@dataclass
 class PolTelemetry:
     """POL frames and what is needed to read them.
 
@@ -72,6 +84,8 @@ class PolTelemetry:
     """The unbiased POL (every calibrated mode at unit gain), where the file has it (pwfc's AOT)."""
     lit: np.ndarray | None = None
     """Mask of the actuators the pupil lights, where the file says (pwfc's AOT)."""
+    basis: ModalBasis | None = None
+    """The modal basis, where the file carries it (an AOT file's modes and modes_to_commands)."""
 
     @property
     def n_frames(self) -> int:
@@ -195,10 +209,14 @@ def pol_from_commands(commands: np.ndarray, residual_commands: np.ndarray, delay
 # readers
 
 
+def _table_layout(table, path) -> tuple[np.ndarray, int]:
+    """(actuator_ij, actuators_across) of a ``ROW``, ``COL`` table (``ACTUATORS``, ``PWFC_ACTUATORS``)."""
+    return layout_from_ij(np.stack([table["ROW"], table["COL"]], axis=1), path)
+
+
 def _aot_layout(hdul, loop, path) -> tuple[np.ndarray, int, float]:
     if "PWFC_ACTUATORS" in hdul:
-        table = hdul["PWFC_ACTUATORS"].data
-        ij, across = layout_from_ij(np.stack([table["ROW"], table["COL"]], axis=1), path)
+        ij, across = _table_layout(hdul["PWFC_ACTUATORS"].data, path)
         pol = hdul["PWFC_POL"].header if "PWFC_POL" in hdul else {}
         return ij, int(pol.get("ACTACROS", across)), float(pol.get("PITCHM", KECK_PITCH_M))
     coords = getattr(loop.commanded_corrector, "actuator_coordinates", None) or []
@@ -258,35 +276,29 @@ def read_aot(path, min_frames: int = 2) -> PolTelemetry:
                                          f"{errors.shape}: they must be the same frames x actuators.")
             pol, decimation, lag = pol_from_commands(commands, errors, float(loop.delay)), 1, float(loop.delay)
     pol = check_pol(pol, len(ij), path, min_frames)
-    return PolTelemetry(pol, rate / decimation, decimation, ij, across, pitch, lag, "aot", str(path), pol_full, lit)
+    return PolTelemetry(pol, rate / decimation, decimation, ij, across, pitch, lag, "aot", str(path), pol_full, lit,
+                        _modal_basis(system, loop, path))
 
 
-def read_modal_basis(path):
-    """The modal basis of an AOT file's first control loop (:class:`pipelines.sky_estimate.ModalBasis`:
-    ``modes_to_commands``, the ``modes`` maps, the telescope's pupil and its pixel), or None
-    where the file lacks any of them."""
-    import aotpy
-
-    from .sky_estimate import ModalBasis
-
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            system = aotpy.AOSystem.read_from_file(str(path), file_type="fits")
-    except Exception:  # not an AOT file, or damaged: read_pol says which
-        return None
-    loops = [lp for lp in system.loops if isinstance(lp, aotpy.ControlLoop)]
+def _modal_basis(system, loop, path) -> ModalBasis | None:
+    """The modal basis of an AOT file's control loop (``modes_to_commands``, the ``modes`` maps,
+    the telescope's pupil and its pixel), or None where the file lacks any of them."""
     tel = system.main_telescope
-    if not loops or loops[0].modes is None or loops[0].modes_to_commands is None or tel is None \
-            or tel.pupil_mask is None or not tel.enclosing_diameter:
+    if loop.modes is None or loop.modes_to_commands is None or tel is None or tel.pupil_mask is None \
+            or not tel.enclosing_diameter:
         return None
-    maps, m2c = np.asarray(loops[0].modes.data, dtype=float), np.asarray(loops[0].modes_to_commands.data, dtype=float)
+    maps, m2c = np.asarray(loop.modes.data, dtype=float), np.asarray(loop.modes_to_commands.data, dtype=float)
     pupil = np.asarray(tel.pupil_mask.data, dtype=float)
+    return ModalBasis(m2c, maps, pupil, float(tel.enclosing_diameter) / max(pupil.shape[0], 1))
+
+
+def check_basis(basis: ModalBasis, path) -> None:
+    """Refuse a modal basis whose parts do not fit together (one sentence naming the file)."""
+    maps, m2c, pupil = basis.maps, basis.m2c, basis.pupil
     if maps.ndim != 3 or m2c.ndim != 2 or maps.shape[0] != m2c.shape[1] or maps.shape[1:] != pupil.shape \
             or not (np.all(np.isfinite(maps)) and np.all(np.isfinite(m2c))):
         raise PipelineInputError(f"The AOT file {path} has modes {maps.shape}, modes_to_commands {m2c.shape} and a "
                                  f"pupil {pupil.shape} that do not fit together.")
-    return ModalBasis(m2c, maps, pupil, float(tel.enclosing_diameter) / pupil.shape[0])
 
 
 def read_pwfc_telemetry(path, hdul, min_frames: int = 2, actuators=None) -> PolTelemetry:
@@ -299,8 +311,7 @@ def read_pwfc_telemetry(path, hdul, min_frames: int = 2, actuators=None) -> PolT
     if actuators is not None:
         ij, across = actuators
     elif "ACTUATORS" in hdul:
-        table = hdul["ACTUATORS"].data
-        ij, across = layout_from_ij(np.stack([table["ROW"], table["COL"]], axis=1), path)
+        ij, across = _table_layout(hdul["ACTUATORS"].data, path)
         across = int(header.get("ACTACROS", across))
     else:
         raise PipelineInputError(f"The telemetry {path} has no ACTUATORS table (an older pwfc wrote it): give the "

@@ -30,6 +30,7 @@ import numpy as np
 
 from .errors import PipelineInputError
 from .frozen_flow import find_frozen_flow
+from .pol_input import ModalBasis, check_basis
 
 R0_MODES = (2, 50)
 """Modes (0-based, end excluded) whose variances give r0: after tip and tilt, the first 48 KL
@@ -45,18 +46,6 @@ VON_KARMAN_CONSTANT = 0.023
 ``e2e.atmosphere.von_karman_psd``)."""
 
 WAVELENGTH_R0_M = 500e-9
-
-
-@dataclass
-class ModalBasis:
-    """What r0 needs from a telemetry file: the commands of each mode (actuators x modes, m of
-    command per m of mode amplitude), each mode's OPD map (modes x n x n, per unit amplitude),
-    the pupil (n x n, 0-1) and the maps' pixel (m)."""
-
-    m2c: np.ndarray
-    maps: np.ndarray
-    pupil: np.ndarray
-    pixel_m: float
 
 
 @dataclass
@@ -108,10 +97,10 @@ def modal_r0(pol_m: np.ndarray, basis: ModalBasis, outer_scale_m: float,
     return float(np.median(r0_each[held])), r0_each
 
 
-def estimate_sky(pol, basis: ModalBasis | None = None, outer_scale_m: float = 20.0,
-                 segment_frames: int = 2048, seed: int = 0) -> SkyEstimate:
+def estimate_sky(pol, outer_scale_m: float = 20.0, segment_frames: int = 2048, seed: int = 0) -> SkyEstimate:
     """The sky of ``pol`` (:class:`pipelines.pol_input.PolTelemetry`, every loop frame): layers,
-    frozen share, and r0 where ``basis`` is given (module docstring)."""
+    frozen share, and r0 where it carries its modal basis (module docstring)."""
+    basis = pol.basis
     if pol.decimation != 1:
         raise PipelineInputError(f"The POL of {pol.path} keeps one frame in {pol.decimation}: the wind peaks need "
                                  "every loop frame.")
@@ -127,6 +116,7 @@ def estimate_sky(pol, basis: ModalBasis | None = None, outer_scale_m: float = 20
     if basis is None:
         est.r0_note = "not measured: the telemetry carries no modal basis (an AOT file's modes and modes_to_commands)"
     else:
+        check_basis(basis, pol.path)
         r0, each = modal_r0(pol.pol_m, basis, outer_scale_m)  # the controlled modes' POL (module docstring)
         est.r0_m, est.r0_per_mode_m = round(r0, 4), [round(float(x), 4) for x in each]
         est.r0_note = (f"median over modes {R0_MODES[0]}-{min(R0_MODES[1], basis.m2c.shape[1]) - 1} of the POL's "
@@ -190,16 +180,15 @@ def measure_sky(telemetry, out=None, frame_rate_hz: float | None = None, actuato
     ``atmosphere.toml`` (where a layer is found) and the figure ``sky.png``/``.pdf``."""
     from .io import write_json
     from .outputs import API, OutputFolder
-    from .pol_input import read_modal_basis, read_pol
+    from .pol_input import read_pol
 
     if not (np.isfinite(outer_scale_m) and 0 < outer_scale_m <= 1e4):
         raise PipelineInputError(f"the outer scale must be in (0, 10000] m, not {outer_scale_m!r}.")
     pol = read_pol(telemetry, frame_rate_hz, actuators, units, min_frames=4 * 2048)
-    basis = read_modal_basis(telemetry) if pol.kind == "aot" else None
     folder = OutputFolder(out, "sky", overwrite=overwrite, labels=labels or API) if out is not None else None
     if folder is not None:
         folder.check()
-    est = estimate_sky(pol, basis, outer_scale_m)
+    est = estimate_sky(pol, outer_scale_m)
     if folder is not None:
         from dataclasses import asdict
         from pathlib import Path

@@ -50,6 +50,18 @@ def tiny_dict(**sections) -> dict:
     return out
 
 
+def to_toml(data: dict) -> str:
+    """A config dict (top-level keys, then one table per section) as TOML text."""
+    import json
+
+    lines = [f"{key} = {json.dumps(value)}" for key, value in data.items() if not isinstance(value, dict)]
+    for key, value in data.items():
+        if isinstance(value, dict):
+            lines.append(f"[{key}]")
+            lines += [f"{k} = {json.dumps(v)}" for k, v in value.items()]
+    return "\n".join(lines) + "\n"
+
+
 def tiny_observation(**extra):
     """The tiny config of a ``pwfc observe`` dataset (a 2nd-order EOF predictor, 3 frames per
     half of 0.05 s of AO), sections updated by ``extra``."""

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from astropy.io import fits
 
-from conftest import tiny_dict
+from conftest import tiny_dict, to_toml
 from pipelines.errors import PipelineInputError
 from pipelines.pol_input import pol_from_commands, read_pol
 
@@ -228,7 +228,7 @@ def test_simulate_aot_cli_writes_the_file_into_out_and_refuses_a_bad_name(tmp_pa
     from e2e.cli import main
 
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(_toml(tiny_dict(loop={"seconds": 0.1, "settle_s": 0.02})))
+    cfg.write_text(to_toml(tiny_dict(loop={"seconds": 0.1, "settle_s": 0.02})))
     assert main(["simulate", str(cfg), "--out", str(tmp_path / "a"), "--aot", "../escape.fits"]) == 2
     assert "--aot" in capsys.readouterr().err and not (tmp_path / "a").exists()
     assert main(["simulate", str(cfg), "--out", str(tmp_path / "a"), "--aot", "run.aot.fits"]) == 0
@@ -238,14 +238,3 @@ def test_simulate_aot_cli_writes_the_file_into_out_and_refuses_a_bad_name(tmp_pa
     assert "run.aot.fits" in str(manifest)
     assert read_pol(tmp_path / "a" / "run.aot.fits").n_frames == 100
 
-
-def _toml(data: dict) -> str:
-    lines = []
-    for key, value in data.items():
-        if not isinstance(value, dict):
-            lines.append(f"{key} = {value!r}")
-    for section, values in data.items():
-        if isinstance(values, dict):
-            lines.append(f"[{section}]")
-            lines += [f"{k} = {str(v).lower() if isinstance(v, bool) else repr(v)}" for k, v in values.items()]
-    return "\n".join(lines) + "\n"

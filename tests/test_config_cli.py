@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import tiny_dict
+from conftest import tiny_dict, to_toml
 from e2e.config import ConfigError, config_from_dict, load_config
 from e2e.config.base import apply_overrides, parse_override
 
@@ -105,7 +105,7 @@ def test_simulate_writes_telemetry_and_summary(tmp_path):
     import tomllib  # noqa: F401  (the config is written as TOML below)
 
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(_to_toml(tiny_dict(loop={"seconds": 0.05})))
+    cfg.write_text(to_toml(tiny_dict(loop={"seconds": 0.05})))
     out = tmp_path / "run"
     proc = run_pwfc("simulate", str(cfg), "--out", str(out), "--set", "controller.gain=0.3")
     assert proc.returncode == 0, proc.stderr
@@ -123,25 +123,13 @@ def test_unstable_gain_exits_2_and_writes_nothing(tmp_path):
     """g = 3.5, gain margin 0.41: the loop runs away (at 2.5-3 it is unstable too but the PyWFS's
     saturation can hold it in a limit cycle below the divergence threshold: tests/test_loop.py)."""
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(_to_toml(tiny_dict(controller={"gain": 3.5}, loop={"seconds": 1.5, "divergence_frames": 100})))
+    cfg.write_text(to_toml(tiny_dict(controller={"gain": 3.5}, loop={"seconds": 1.5, "divergence_frames": 100})))
     out = tmp_path / "run"
     proc = run_pwfc("simulate", str(cfg), "--out", str(out))
     assert proc.returncode == 2
     errors = [line for line in proc.stderr.splitlines() if not line.startswith("pwfc: warning:")]
     assert len(errors) == 1 and "diverged" in errors[0]
     assert not out.exists()
-
-
-def _to_toml(data: dict) -> str:
-    lines = []
-    for key, value in data.items():
-        if not isinstance(value, dict):
-            lines.append(f"{key} = {json.dumps(value)}")
-    for key, value in data.items():
-        if isinstance(value, dict):
-            lines.append(f"[{key}]")
-            lines += [f"{k} = {json.dumps(v)}" for k, v in value.items()]
-    return "\n".join(lines) + "\n"
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.toml")), ids=lambda p: p.name)
