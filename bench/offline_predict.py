@@ -182,6 +182,9 @@ def layers(args) -> dict:
                          "true_r0_m": 0.16, "frozen_share_configured": cfg.atmosphere.frozen_fraction,
                          "estimated_layers": est.layers, "estimated_frozen_share": est.frozen_share,
                          "estimated_r0_m": est.r0_m, "sky_seconds": time.perf_counter() - t0,
+                         "true_boiling_time_s": cfg.atmosphere.boiling_time_s,
+                         "estimated_boiling_time_s": est.boiling_time_s,
+                         "estimated_boiling_time_68_s": est.boiling_time_68_s,
                          "loop_frozen_share_measured": run.summary.get("frozen_share_measured")}
     out["seconds"] = args.seconds
     return out
@@ -190,11 +193,13 @@ def layers(args) -> dict:
 def resim(args) -> dict:
     """The loop from telemetry to a simulated sky, closed: the quickstart's sky (its first replica)
     run for ``--seconds`` s as an AOT file; ``pwfc sky`` on it; the quickstart re-run with the
-    measured ``[atmosphere]`` (the same seed, the default boiling); ``pwfc predict`` on both, with
-    the quickstart's predictor."""
+    measured ``[atmosphere]`` (the same seed), and again with the measured layers but the
+    original's boiling (which separates what the layers' estimate and the boiling's each do to
+    the gain); ``pwfc predict`` on all three, with the quickstart's predictor."""
     import e2e
     from e2e.config import config_from_dict
     from e2e.config.base import read_toml
+    from e2e.atmosphere import layer_specs
     from e2e.config.campaign import load_campaign
     from pipelines.sky_estimate import measure_sky
 
@@ -204,19 +209,29 @@ def resim(args) -> dict:
         tmp = Path(tmp)
         cfg = load_campaign(qs).datasets[0].config
         e2e.simulate(cfg, args.seconds, slopes=True).write_aot(tmp / "original.fits")
+        t0 = time.perf_counter()
         sky = measure_sky(tmp / "original.fits", tmp / "sky")
+        out["sky_seconds"] = time.perf_counter() - t0
         measured = read_toml(tmp / "sky" / "atmosphere.toml")["atmosphere"]
         data = cfg.model_dump(exclude_none=True)
-        data["atmosphere"] = {**{k: v for k, v in data["atmosphere"].items()
-                                 if k not in ("profile", "wind_direction_deg", "r0_m", "layers", "wind_speed_scale",
-                                              "outer_scale_m")}, **measured}
-        again = config_from_dict(data)
-        e2e.simulate(again, args.seconds).telemetry.write(tmp / "resimulated.fits")
-        for name in ("original", "resimulated"):
+        kept = {k: v for k, v in data["atmosphere"].items()
+                if k not in ("profile", "wind_direction_deg", "r0_m", "layers", "wind_speed_scale", "outer_scale_m")}
+        runs = {"resimulated": {**kept, **measured},
+                "resimulated_true_boiling": {**kept, **{k: v for k, v in measured.items()
+                                                        if k not in ("boiling_time_s", "frozen_fraction")}}}
+        for name, atmosphere in runs.items():
+            e2e.simulate(config_from_dict({**data, "atmosphere": atmosphere}), args.seconds).telemetry.write(
+                tmp / f"{name}.fits")
+        for name in ("original", *runs):
             s = e2e.predict(tmp / f"{name}.fits", None, qs).summary
             out[name] = {k: s[k] for k in ("gain", "gain_lo", "gain_hi", "rms_hold_nm", "rms_pred_nm")}
+        out["true_atmosphere"] = {"layers": [{"speed_mps": lay.speed_mps, "direction_deg": lay.direction_deg,
+                                              "cn2_fraction": lay.cn2_fraction} for lay in layer_specs(cfg.atmosphere)],
+                                  "r0_m": cfg.atmosphere.r0_m, "boiling_time_s": cfg.atmosphere.boiling_time_s,
+                                  "frozen_fraction": cfg.atmosphere.frozen_fraction}
         out["measured_atmosphere"] = measured
-        out["sky"] = {"layers": sky.layers, "frozen_share": sky.frozen_share, "r0_m": sky.r0_m}
+        out["sky"] = {"layers": sky.layers, "frozen_share": sky.frozen_share, "r0_m": sky.r0_m,
+                      "boiling_time_s": sky.boiling_time_s, "boiling_time_68_s": sky.boiling_time_68_s}
     out["seconds"] = args.seconds
     return out
 

@@ -17,10 +17,10 @@ The KAON 303 seven-layer profile or a single layer. Each layer's phase power is 
     labelled choice with its range in docs/SOURCES.md, bounded below by the 1-10 ms over which
     frozen flow is accurate (Schoeck & Spillar 2000). Measured as Poyneer, van Dam & Veran (2009)
     measure Keck's telemetry (the power in each mode's wind peaks), the quickstart's sky holds
-    0.21 (their 0.2-0.4; docs/SCIENCE.md). The site's coherence time is set by the translation,
+    0.26 (their 0.2-0.4; docs/SCIENCE.md). The site's coherence time is set by the translation,
     as a MASS sees it.
   - ``"slow"`` (the default before): the same boiling in place, not moving; only the frozen share
-    translates (f = 0.3 then, which measures 0.10 their way: below Keck's range).
+    translates (f = 0.3 then, which measures 0.12 their way: below Keck's range).
   - ``"wind_matched_ar1"`` (the model of earlier versions, kept to reproduce their results): in
     place, decorrelating over the site's coherence time tau0 (0.314 r0 / v_eff) exactly as much
     as the layer's frozen flow would, ``exp(-tau0 / tau_k) = J0(2 pi |k| v tau0)``, i.e.

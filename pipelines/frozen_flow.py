@@ -20,15 +20,19 @@ Here, on POL commands (frames x actuators, any unit of OPD):
    peak; unlike a local background it holds no share of the 0-Hz power of slow evolution,
    nor of the overlapping peaks of the other layers;
 4. a search over a grid of velocities: a candidate's score is the excess, as a fraction of the
-   mode's power (each mode weighs alike), summed over the bins within ``PEAK_HALF_WIDTH`` of
-   ``-k.v`` in every mode whose peak does not reach its mirror (``|k.v|`` resolved from 0 Hz);
-5. the best candidate is a layer if its score is above the highest score that any of
-   ``NULL_DRAWS`` sign-flipped copies of the excess reaches (each segment's excess multiplied by
-   +1 or -1, half of each: under no frozen flow the segments' excesses are even in sign, so the
-   copies sample the best score noise alone reaches, every velocity searched included; a layer's
-   peak cancels in them; the threshold is scaled up for the segments' overlap). Its power,
-   counted over a peak widened with the layer's speed (``APERTURE_SPREAD``), is then cleared
-   before the next search (at most ``max_layers``).
+   mode's power (each mode weighs alike), summed over the bins within a half-width of ``-k.v``
+   in every mode whose peak does not reach its mirror (``|k.v|`` resolved from 0 Hz); the
+   half-width grows with the speed (``SCORE_SPREAD``), as the peak of a fast layer spreads over
+   more bins (a mode mixes the spatial frequencies within the taper's main lobe, and the layer
+   moves each by its own k.v);
+5. the best candidate, its score in units of the noise's at its half-width, is a layer if it
+   stands above the highest that any of ``NULL_DRAWS`` sign-flipped copies of the excess reaches
+   (each segment's excess multiplied by +1 or -1, half of each: under no frozen flow the
+   segments' excesses are even in sign, so the copies sample the best score noise alone
+   reaches, every velocity searched included; a layer's peak cancels in them; the copies' scores
+   also give the noise's scale at each half-width, and the threshold is scaled up for the
+   segments' overlap). Its power, counted over a peak widened with the layer's speed
+   (``APERTURE_SPREAD``), is then cleared before the next search (at most ``max_layers``).
 
 The share so measured is below the true frozen share by the power of the unresolved modes
 (the low spatial frequencies, where k.v is small) and of the layers too weak to be found in the
@@ -48,12 +52,18 @@ PEAK_HALF_WIDTH = 3
 """Bins either side of -k.v in a candidate's score: the Hann window's main lobe (2 bins) and the
 spread of a mode over its neighbours on the finite actuator grid."""
 
+SCORE_SPREAD = 1.0
+"""A candidate of speed |v| is scored over ``|v| x SCORE_SPREAD / (grid width)`` Hz either side of
+-k.v (at least ``PEAK_HALF_WIDTH`` bins): the half-width of the taper's main lobe (1 / width) times
+the speed. Measured (tests/test_frozen_flow.py): scored over ``PEAK_HALF_WIDTH`` alone, the 58 m/s
+layers of the quickstart's sky (11 % and 10 % of its Cn2) are not found; at 1.0 they are."""
+
 APERTURE_SPREAD = 2.5
 """A found layer's peak is counted, and cleared, over ``|v| x APERTURE_SPREAD / (grid width)`` Hz
 either side of -k.v (at least ``PEAK_HALF_WIDTH`` bins): a mode of the tapered grid mixes the
 spatial frequencies within the taper's main lobe (2 / width to its first zero, in each
 direction), weighted by the k^(-11/3) spectrum, and the layer moves each by its own k.v. Measured
-(tests/test_frozen_flow.py): at 1.5 the lobe's tails come back as false layers along the same
+(tests/test_frozen_flow.py): at 1.0 the lobe's tails come back as false layers along the same
 wind, at 2.5 they do not."""
 
 NULL_DRAWS = 19
@@ -77,6 +87,7 @@ class FrozenFlow:
     resolution_hz: float = 0.0
     segment_frames: int = 0
     null_score: float = 0.0
+    """The detection threshold, in units of the noise's score at each candidate's half-width."""
 
 
 def mode_segments(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: int, pitch_m: float,
@@ -138,35 +149,50 @@ def mirror_excess(psd: np.ndarray) -> np.ndarray:
     return psd - np.take(psd, (-np.arange(n_bins)) % n_bins, axis=-2)
 
 
-def _scores(windowed: np.ndarray, f_step: float, kx: np.ndarray, ky: np.ndarray, vx: np.ndarray, vy: np.ndarray):
-    """Score of each candidate velocity (vx[i], vy[i]): the windowed excess at -k.v summed over the
+def score_half_widths(vx: np.ndarray, vy: np.ndarray, f_step: float, width_m: float) -> np.ndarray:
+    """Bins either side of -k.v over which each candidate (vx[i], vy[i]) is scored (``SCORE_SPREAD``)."""
+    return np.maximum(PEAK_HALF_WIDTH, np.rint(SCORE_SPREAD * np.hypot(vx, vy) / width_m / f_step)).astype(int)
+
+
+def _scores(fraction: np.ndarray, f_step: float, kx: np.ndarray, ky: np.ndarray, vx: np.ndarray, vy: np.ndarray,
+            half_widths: np.ndarray) -> np.ndarray:
+    """Score of each candidate velocity (vx[i], vy[i]): the excess as a fraction of each mode's
+    power, ``fraction`` (bins, modes), summed over the candidate's half-width about -k.v in the
     modes whose window does not reach its mirror image."""
-    n_bins = windowed.shape[0]
+    n_bins = fraction.shape[0]
     out = np.empty(len(vx))
     modes = np.arange(len(kx))
-    for start in range(0, len(vx), 512):
-        sl = slice(start, start + 512)
-        nearest = np.rint(-(np.outer(vx[sl], kx) + np.outer(vy[sl], ky)) / f_step).astype(int)
-        resolved = np.abs(nearest) > PEAK_HALF_WIDTH
-        out[sl] = np.sum(np.where(resolved, windowed[nearest % n_bins, modes], 0.0), axis=1)
+    for half in np.unique(half_widths):
+        windowed = _circular_sum(fraction, int(half))
+        candidates = np.nonzero(half_widths == half)[0]
+        for start in range(0, len(candidates), 512):
+            sl = candidates[start:start + 512]
+            nearest = np.rint(-(np.outer(vx[sl], kx) + np.outer(vy[sl], ky)) / f_step).astype(int)
+            resolved = np.abs(nearest) > half
+            out[sl] = np.sum(np.where(resolved, windowed[nearest % n_bins, modes], 0.0), axis=1)
     return out
 
 
-def _null_score(segments_excess: np.ndarray, mode_power: np.ndarray, f_step: float, kx, ky, vx, vy,
-                rng: np.random.Generator) -> float:
-    """The highest score that ``NULL_DRAWS`` copies of the excess, each segment's sign flipped at
-    random (half of them), reach over the candidates ``(vx, vy)``, scaled for the segments'
-    overlap (``OVERLAP_CORRELATION``)."""
+def _null_scores(segments_excess: np.ndarray, mode_power: np.ndarray, f_step: float, kx, ky, vx, vy,
+                 half_widths: np.ndarray, rng: np.random.Generator) -> tuple[float, np.ndarray]:
+    """(threshold, noise scale of each candidate's score): ``NULL_DRAWS`` copies of the excess,
+    each segment's sign flipped at random (half of them), scored at every candidate; the scale is
+    the copies' sd at each half-width, the threshold the highest score in those units that a copy
+    reaches, scaled for the segments' overlap (``OVERLAP_CORRELATION``)."""
     n_seg = segments_excess.shape[0]
-    best = -np.inf
+    draws = []
     for _ in range(NULL_DRAWS):
         signs = np.where(rng.permutation(n_seg) < n_seg // 2, 1.0, -1.0)
         if n_seg % 2:
             signs[rng.integers(n_seg)] = 0.0  # an odd count: one segment left out, the rest balanced
         flipped = np.tensordot(signs, segments_excess, axes=1) / n_seg
-        best = max(best, float(np.max(_scores(_circular_sum(flipped, PEAK_HALF_WIDTH) / mode_power,
-                                              f_step, kx, ky, vx, vy))))
-    return best * np.sqrt(1 + 2 * OVERLAP_CORRELATION * (n_seg - 1) / n_seg)
+        draws.append(_scores(flipped / mode_power, f_step, kx, ky, vx, vy, half_widths))
+    draws = np.array(draws)
+    scale = np.empty(len(vx))
+    for half in np.unique(half_widths):
+        scale[half_widths == half] = np.std(draws[:, half_widths == half])
+    best = float(np.max(draws / scale))
+    return best * np.sqrt(1 + 2 * OVERLAP_CORRELATION * (n_seg - 1) / n_seg), scale
 
 
 def find_frozen_flow(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: int, pitch_m: float,
@@ -184,22 +210,24 @@ def find_frozen_flow(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across:
     excess = segments_excess.mean(axis=0)
     grid = np.arange(-max_speed_mps, max_speed_mps + 0.5 * speed_step_mps, speed_step_mps)
     vx, vy = (a.ravel() for a in np.meshgrid(grid, grid))
-    threshold = _null_score(segments_excess, mode_power, f_step, kx, ky, vx, vy, np.random.default_rng(seed))
     n_bins, width_m = psd.shape[0], actuators_across * pitch_m
+    half_widths = score_half_widths(vx, vy, f_step, width_m)
+    threshold, scale = _null_scores(segments_excess, mode_power, f_step, kx, ky, vx, vy, half_widths,
+                                    np.random.default_rng(seed))
     mirror = (-np.arange(n_bins)) % n_bins
     layers = []
     for _ in range(max_layers):
-        windowed = _circular_sum(excess, PEAK_HALF_WIDTH) / mode_power  # each mode weighs alike
-        scores = _scores(windowed, f_step, kx, ky, vx, vy)
+        fraction = excess / mode_power  # each mode weighs alike
+        scores = _scores(fraction, f_step, kx, ky, vx, vy, half_widths) / scale
         best = int(np.argmax(scores))
         if not scores[best] > threshold:
             break
         fine = np.arange(-speed_step_mps, speed_step_mps * 1.01, speed_step_mps / 4)  # refine about it
         fx, fy = (a.ravel() + b for a, b in zip(np.meshgrid(fine, fine), (vx[best], vy[best])))
-        fine_scores = _scores(windowed, f_step, kx, ky, fx, fy)
+        fine_scores = _scores(fraction, f_step, kx, ky, fx, fy, np.full(len(fx), half_widths[best]))
         v = np.array([fx[np.argmax(fine_scores)], fy[np.argmax(fine_scores)]])
-        power = _clear_peaks(excess, mirror, -(kx * v[0] + ky * v[1]) / f_step,
-                             max(PEAK_HALF_WIDTH, APERTURE_SPREAD * np.hypot(*v) / width_m / f_step))
+        power = clear_peaks(excess, mirror, -(kx * v[0] + ky * v[1]) / f_step,
+                            max(PEAK_HALF_WIDTH, APERTURE_SPREAD * np.hypot(*v) / width_m / f_step))
         layers.append({"vx_mps": float(v[0]), "vy_mps": float(v[1]), "speed_mps": float(np.hypot(*v)),
                        "direction_deg": float(np.degrees(np.arctan2(v[1], v[0])) % 360),
                        "power_fraction": float(np.mean(power / mode_power)),
@@ -208,7 +236,7 @@ def find_frozen_flow(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across:
     return FrozenFlow(share, layers, f_step, segment_frames, threshold)
 
 
-def _clear_peaks(excess: np.ndarray, mirror: np.ndarray, centre_bins: np.ndarray, half_width_bins: float):
+def clear_peaks(excess: np.ndarray, mirror: np.ndarray, centre_bins: np.ndarray, half_width_bins: float):
     """The excess (per mode) within ``half_width_bins`` of each mode's ``centre_bins``, on the
     peak's side of 0 Hz, in the modes that a score counts (``|centre| > PEAK_HALF_WIDTH``); those
     bins and their mirrors are then zeroed, so that the power is counted once."""

@@ -11,6 +11,17 @@ controllable power, and r0.
   ``f = -k.v`` lined up across the modes). Each layer's ``power_fraction`` is the share of the
   controllable power in its peaks; their sum, the frozen share, is what Poyneer et al. report
   (a lower bound on the translating share, docs/SCIENCE.md).
+- **Winds, Cn2 shares, boiling**: against the forward model of :mod:`pipelines.layer_model` (what a
+  translating layer puts in each tapered mode), on the modes' correlations ``R_m(tau) / R_m(0)``:
+  each layer's wind refined at 0.1-0.3 s (the search finds them 0.3-1.5 m/s off: the taper
+  mixes slower-turning spatial frequencies into each peak); the layers' shares of the power,
+  non-negative least squares at 2-200 ms (from the loop's lag, where they make the integrator's
+  error, to where they have turned apart), normalised over the layers found (``cn2_fraction``:
+  the power of layers too weak to be found goes to the others); and the boiling time
+  ``tau_c`` of ``tau_k = tau_c (|k| / k_c)^(-2/3)``, fitted at 0.05-0.6 s, with a 68 %
+  delete-a-block jackknife interval (sampling only). It is measured within 20 % up to about
+  0.5 s; beyond, the layers cross the taper before they boil much, and the model's own error
+  is a factor up to 2 (docs/SCIENCE.md).
 - **r0** (500 nm): from the variances of the POL's modal coefficients, ``a = pinv(M2C) w``, against
   von Karman's, ``var a_i = int |H_i(k)|^2 0.023 r0^(-5/3) (k^2 + L0^-2)^(-11/6) d^2k`` with
   ``H_i`` the Fourier transform of mode i's projection weights on the pupil
@@ -30,6 +41,8 @@ import numpy as np
 
 from .errors import PipelineInputError
 from .frozen_flow import find_frozen_flow
+from .layer_model import (BOILING_LAGS_S, FRACTION_LAGS_S, REFINE_LAGS_S, LayerModel, boiling_fit, layer_shares,
+                          mode_correlations, refine_winds)
 from .pol_input import ModalBasis, check_basis
 
 R0_MODES = (2, 50)
@@ -47,6 +60,14 @@ VON_KARMAN_CONSTANT = 0.023
 
 WAVELENGTH_R0_M = 500e-9
 
+NO_BOILING_RATE_HZ = 0.01
+"""A boiling rate below 1 / (100 s) is reported as none: telemetry cannot tell it from frozen
+flow (a layer crosses the 12 m taper in about a second)."""
+
+BOILING_BLOCKS = 10
+"""Most blocks of the delete-a-block jackknife of the boiling rate (each at least 5 times the
+longest lag, ``layer_model.BOILING_LAGS_S``; at least 2)."""
+
 
 @dataclass
 class SkyEstimate:
@@ -57,6 +78,9 @@ class SkyEstimate:
     r0_note: str = ""
     detection_threshold: float = 0.0
     resolution_hz: float = 0.0
+    boiling_time_s: float | None = None
+    boiling_time_68_s: list = field(default_factory=list)
+    boiling_note: str = ""
 
 
 def von_karman_mode_variances(basis: ModalBasis, modes: np.ndarray, outer_scale_m: float,
@@ -106,13 +130,16 @@ def estimate_sky(pol, outer_scale_m: float = 20.0, segment_frames: int = 2048, s
                                  "every loop frame.")
     series = pol.pol_full_m if pol.pol_full_m is not None else pol.pol_m
     lit = pol.lit if pol.lit is not None and pol.lit.sum() >= 4 else np.ones(len(pol.actuator_ij), bool)
-    found = find_frozen_flow(series[:, lit], pol.actuator_ij[lit], pol.actuators_across, pol.pitch_m,
+    ij = pol.actuator_ij[lit]
+    found = find_frozen_flow(series[:, lit], ij, pol.actuators_across, pol.pitch_m,
                              pol.frame_rate_hz, segment_frames, seed=seed)
-    layers = [{"speed_mps": round(lay["speed_mps"], 2), "direction_deg": round(lay["direction_deg"], 1),
-               "vx_mps": round(lay["vx_mps"], 2), "vy_mps": round(lay["vy_mps"], 2),
-               "power_fraction": round(lay["power_fraction"], 4)} for lay in found.layers]
-    est = SkyEstimate(layers, round(found.share, 4), detection_threshold=found.null_score,
+    est = SkyEstimate([], round(found.share, 4), detection_threshold=found.null_score,
                       resolution_hz=found.resolution_hz)
+    if found.layers:
+        est.layers, rate, rate_sd = _model_layers(series[:, lit], ij, pol, found.layers, outer_scale_m)
+        _set_boiling(est, rate, rate_sd)
+    else:
+        est.boiling_note = "not measured: no layer found"
     if basis is None:
         est.r0_note = "not measured: the telemetry carries no modal basis (an AOT file's modes and modes_to_commands)"
     else:
@@ -124,14 +151,62 @@ def estimate_sky(pol, outer_scale_m: float = 20.0, segment_frames: int = 2048, s
     return est
 
 
+def _lag_frames(lags_s, frame_rate_hz: float) -> np.ndarray:
+    return np.unique(np.maximum(1, np.rint(np.asarray(lags_s) * frame_rate_hz).astype(int)))
+
+
+def _model_layers(pol_lit: np.ndarray, ij: np.ndarray, pol, found: list[dict], outer_scale_m: float):
+    """(layers with refined winds and Cn2 shares, boiling rate 1/s, its jackknife sd) from the
+    modes' correlations against :class:`pipelines.layer_model.LayerModel`'s (module docstring)."""
+    rate_hz = pol.frame_rate_hz
+    sets = {name: _lag_frames(lags, rate_hz) for name, lags in
+            (("refine", REFINE_LAGS_S), ("shares", FRACTION_LAGS_S), ("boiling", BOILING_LAGS_S))}
+    every = np.unique(np.concatenate(list(sets.values())))
+    blocks = int(np.clip(len(pol_lit) // (5 * every[-1]), 2, BOILING_BLOCKS))
+    corr_blocks = mode_correlations(pol_lit, ij, pol.actuators_across, pol.pitch_m, every, blocks)
+    rows = {name: np.searchsorted(every, lags) for name, lags in sets.items()}
+    seconds = {name: lags / rate_hz for name, lags in sets.items()}
+    corr = corr_blocks.mean(axis=0)
+    model = LayerModel(ij, pol.actuators_across, pol.pitch_m, outer_scale_m)
+    winds = refine_winds(model, corr[rows["refine"]], seconds["refine"], [(x["vx_mps"], x["vy_mps"]) for x in found])
+    shares = layer_shares(model, corr[rows["shares"]], seconds["shares"], winds)
+    frozen = [model.correlation(v, seconds["boiling"]) for v in winds]
+    rate = boiling_fit(model, frozen, seconds["boiling"], corr[rows["boiling"]])
+    others = [boiling_fit(model, frozen, seconds["boiling"], np.delete(corr_blocks, b, axis=0).mean(axis=0)[rows["boiling"]])
+              for b in range(blocks)]
+    rate_sd = float(np.sqrt((blocks - 1) / blocks * np.sum((np.array(others) - np.mean(others)) ** 2)))
+    total = float(shares.sum()) or 1.0
+    layers = []
+    for lay, v, share in zip(found, winds, shares):
+        layers.append({"speed_mps": round(float(np.hypot(*v)), 2),
+                       "direction_deg": round(float(np.degrees(np.arctan2(v[1], v[0])) % 360), 1),
+                       "vx_mps": round(float(v[0]), 2), "vy_mps": round(float(v[1]), 2),
+                       "power_fraction": round(lay["power_fraction"], 4),
+                       "cn2_fraction": round(float(share) / total, 4),
+                       "found_speed_mps": round(lay["speed_mps"], 2),
+                       "found_direction_deg": round(lay["direction_deg"], 1)})
+    return layers, rate, rate_sd
+
+
+def _set_boiling(est: SkyEstimate, rate_hz: float, sd_hz: float) -> None:
+    """The boiling time and its 68 % interval from the rate (1/s) and its sd; a rate of 0 (or an
+    interval reaching 0) leaves the time (or the interval's upper end) unbounded: None."""
+    to_time = lambda r: None if r < NO_BOILING_RATE_HZ else round(1.0 / r, 3)
+    est.boiling_time_s = to_time(rate_hz)
+    est.boiling_time_68_s = [to_time(rate_hz + sd_hz), to_time(rate_hz - sd_hz)]
+    est.boiling_note = ("decorrelation time at the DM's cutoff of the layers' power, tau_k = tau_c (|k| / k_c)^(-2/3), "
+                        "from the modes' correlations at 0.05-0.6 s against frozen layers'; None: no boiling measured "
+                        "(telemetry cannot tell a boiling time much beyond the taper's crossing time from none)")
+
+
 def atmosphere_toml(est: SkyEstimate, outer_scale_m: float, source: str) -> str:
     """An ``[atmosphere]`` section pwfc configs accept: the ``"custom"`` profile of the layers
-    found, their Cn2 shares in proportion to their power in the wind peaks (the model gives the
-    power not found in peaks to the same layers, where the default evolution boils it), r0."""
+    found, with their refined winds and Cn2 shares (the power the search did not resolve into a
+    layer goes to them in proportion), the boiling time measured (pure frozen flow where none is),
+    and r0."""
     if not est.layers:
         raise PipelineInputError(f"no frozen-flow layer stands above the noise in {source}: there is no "
                                  "[atmosphere] section to write (record longer, or the sky boils too fast).")
-    total = sum(lay["power_fraction"] for lay in est.layers)
     lines = [f"# written by pwfc sky from {source}",
              f"# frozen share measured: {est.frozen_share:.3f} of the controllable power in {len(est.layers)} "
              "wind peak(s)", "[atmosphere]", 'profile = "custom"']
@@ -140,8 +215,14 @@ def atmosphere_toml(est: SkyEstimate, outer_scale_m: float, source: str) -> str:
     else:
         lines.append(f"# r0_m {est.r0_note}")
     lines.append(f"outer_scale_m = {outer_scale_m:g}")
+    lo, hi = (est.boiling_time_68_s + [None, None])[:2]
+    span = f"68 %: {lo if lo is not None else 0:g} s to {f'{hi:g} s' if hi is not None else 'none'}"
+    if est.boiling_time_s is None:
+        lines.append(f"frozen_fraction = 1.0            # no boiling measured ({span})")
+    else:
+        lines.append(f"boiling_time_s = {min(est.boiling_time_s, 1e4):.3f}          # measured ({span})")
     for lay in est.layers:
-        lines += ["[[atmosphere.layers]]", f"cn2_fraction = {lay['power_fraction'] / total:.4f}",
+        lines += ["[[atmosphere.layers]]", f"cn2_fraction = {max(lay['cn2_fraction'], 1e-4):.4f}",
                   f"speed_mps = {lay['speed_mps']:.2f}", f"direction_deg = {lay['direction_deg']:.1f}"]
     return "\n".join(lines) + "\n"
 

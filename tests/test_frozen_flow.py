@@ -50,21 +50,31 @@ def test_one_frozen_layer_is_found_with_its_wind(frozen_layer):
 
 
 def test_narrow_peak_counting_leaves_false_layers_along_the_wind(monkeypatch):
-    """The reason for APERTURE_SPREAD: counted and cleared over 1.5 / width, the tails of the
-    partly frozen layer's peaks are found again as a layer along the same wind (measured: a second
-    at 24 m/s, 34 deg, 0.02 of the power); at 2.5 they are not."""
+    """The reason for APERTURE_SPREAD: counted and cleared over 1.0 / width, the tails of the
+    partly frozen layer's peaks are found again as layers along the same wind (measured: two more,
+    19.5 m/s at 26 deg and 20.6 m/s at 39 deg, 0.02 of the power each); at 2.5 they are not."""
     sky = sampled_sky(ONE_LAYER.model_copy(update={"frozen_fraction": 0.3, "evolution": "slow"}))
     assert len(find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers) == 1
-    monkeypatch.setattr(frozen_flow, "APERTURE_SPREAD", 1.5)
+    monkeypatch.setattr(frozen_flow, "APERTURE_SPREAD", 1.0)
     assert len(find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers) > 1
 
 
 def test_the_threshold_allows_for_the_overlap_of_segments(monkeypatch):
-    """The reason for OVERLAP_CORRELATION: with sign flips alone the copies' scores scatter less
-    than the excess's, and slow evolution in place with no frozen flow shows a false layer
-    (measured: 4.4 m/s, score 4.82 against 4.79; with the overlap allowed for, the threshold is
-    5.5)."""
-    sky = sampled_sky(AtmosphereConfig(frozen_fraction=0.0, evolution="slow"))
+    """The reason for OVERLAP_CORRELATION: the sign-flipped copies' scores scatter less than the
+    excess's own by sqrt(1 + 2 rho (K - 1) / K) = 1.14 over K = 8 half-overlapping segments. On
+    slow evolution in place with no frozen flow, the excess's scores, in units of the copies'
+    scatter, scatter by 1.21 (measured); with the overlap not allowed for, that sky shows a false
+    layer (best score 6.36 against a threshold of 6.32; 7.18 with it)."""
+    sky = sampled_sky(AtmosphereConfig(frozen_fraction=0.0, evolution="slow"), seed=2)
+    kx, ky, segments = frozen_flow.mode_segments(sky, actuators()[1], N, PITCH, 2048)
+    f_step, power = RATE / 2048, segments.mean(axis=0).sum(axis=0)
+    excess = frozen_flow.mirror_excess(segments)
+    grid = np.arange(-80.0, 80.5, 1.0)
+    vx, vy = (a.ravel() for a in np.meshgrid(grid, grid))
+    half = frozen_flow.score_half_widths(vx, vy, f_step, N * PITCH)
+    _, scale = frozen_flow._null_scores(excess, power, f_step, kx, ky, vx, vy, half, np.random.default_rng(0))
+    spread = np.std(frozen_flow._scores(excess.mean(axis=0) / power, f_step, kx, ky, vx, vy, half) / scale)
+    assert 1.05 < spread < 1.35
     assert find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers == []
     monkeypatch.setattr(frozen_flow, "OVERLAP_CORRELATION", 0.0)
     assert len(find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers) == 1
@@ -116,9 +126,9 @@ def strongest_layers_found(result) -> bool:
 def test_the_default_sky_shows_its_strongest_layers():
     """The default sky (KAON 303, winds doubled, every layer translating and boiling over 1 s at
     the DM cutoff, golden-angle directions): the two strongest layers are found, and the share
-    (measured 0.44) lies between the slow sky's (below) and pure frozen flow's 0.85: all of it
+    (measured 0.49) lies between the slow sky's (below) and pure frozen flow's 0.85: all of it
     moves, but what boils within a 2 s segment leaves the peak, and the layers too weak for 10 s of
-    telemetry are not counted. Through the loop's POL the same sky measures 0.21 (docs/SCIENCE.md)."""
+    telemetry are not counted. Through the loop's POL the same sky measures 0.26 (docs/SCIENCE.md)."""
     result = found(AtmosphereConfig(wind_speed_scale=2.0))
     assert strongest_layers_found(result), result.layers
     assert 0.3 < result.share < 0.6
@@ -126,7 +136,7 @@ def test_the_default_sky_shows_its_strongest_layers():
 
 def test_the_slow_sky_shows_its_strongest_layers():
     """The slow sky of earlier versions (frozen share 0.3, the rest boiling in place): the two
-    strongest layers are found; the share found, 0.17-0.20 on three seeds, is below the 0.3
+    strongest layers are found; the share found (0.17 in 16.4 s, docs/SCIENCE.md) is below the 0.3
     configured by the unresolved modes and the layers too weak for 10 s of telemetry (0.3 x Cn2 =
     0.03-0.01 each at 58 m/s)."""
     result = found(SLOW_SKY)

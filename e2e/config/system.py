@@ -97,7 +97,7 @@ class AtmosphereConfig(Section):
         "share of the controllable phase power (the DM's Fourier square) that moves as pure frozen flow "
         "with each layer's wind, never changing; the rest evolves as `evolution` says. Default 0: with "
         "the default 'translating' evolution every layer already moves with its wind, and its slow "
-        "boiling leaves 0.21 of the power in the wind peaks as Poyneer, van Dam & Veran 2009 measure it "
+        "boiling leaves 0.26 of the power in the wind peaks as Poyneer, van Dam & Veran 2009 measure it "
         "(they find 20-40 % on Keck and Altair telemetry; docs/SCIENCE.md). 1 = pure frozen flow "
         "(turbulence played on a DM)"))
     evolution: Literal["translating", "slow", "wind_matched_ar1"] = Field("translating", description=(
