@@ -14,8 +14,9 @@ jackknife, PSDs; no figure). Reference, warmed up and timed in the same run: the
 D^T + alpha I)^-1`` solved once, the test frames' D times the filter, and the two RMS errors
 (no bands, no intervals). Medians over ``--repeats``.
 
-Also ``pwfc sky`` (``pipelines.measure_sky``) on the first 10 s of the same POL (no reference:
-the wind-peak search is ours; ``e2e.frozen_share`` calls the same function).
+Also ``pwfc sky`` (``pipelines.measure_sky``) on the first 10 s of the same POL, and on 10 s of
+the quickstart's own loop (an AOT file; its layers refined and fitted, the boiling and r0) (no
+reference: the method is ours; ``e2e.frozen_share`` calls the same search).
 
 ``skies``: the quickstart system (``configs/quickstart.toml``), on its default sky and on pure
 frozen flow (``atmosphere.frozen_fraction = 1``), ``--seconds`` s each, same seed: an integrator
@@ -108,7 +109,9 @@ def timing(args) -> dict:
             t0 = time.perf_counter()
             est = sky()
             t_sky.append(time.perf_counter() - t0)
+        loop_sky = loop_sky_timing(Path(tmp), args.repeats)
     return {"sky_10s_s": {"min": min(t_sky), "median": float(np.median(t_sky)), "max": max(t_sky)},
+            "sky_10s_loop_pol": loop_sky,
             "sky_layers_found": len(est.layers),  # its layers move 0.2-0.4 actuators a frame, 120-240 m/s at
             # 1 kHz, beyond the search's 80 m/s: a timing, not a test (tests/test_sky_estimate.py tests)
             "frames": args.frames, "actuators": len(ij), "order": 10, "train_frames": n_train,
@@ -118,6 +121,25 @@ def timing(args) -> dict:
             "ours_gain": s["gain"], "ours_rms_hold_nm": s["rms_hold_nm"], "ours_rms_pred_nm": s["rms_pred_nm"],
             "reference_gain": hold / pred, "reference_rms_hold_nm": hold * 600, "reference_rms_pred_nm": pred * 600,
             "load_avg": os.getloadavg()}
+
+
+def loop_sky_timing(tmp: Path, repeats: int) -> dict:
+    """``pwfc sky`` on 10 s of the quickstart's own loop (its first replica's sky, an AOT file):
+    the layers found, refined and fitted, the boiling and r0."""
+    import e2e
+    from e2e.config.campaign import load_campaign
+    from pipelines.sky_estimate import measure_sky
+
+    cfg = load_campaign(ROOT / "configs" / "quickstart.toml").datasets[0].config
+    e2e.simulate(cfg, 10.0, slopes=True).write_aot(tmp / "loop.fits")
+    measure_sky(tmp / "loop.fits")  # warm up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        est = measure_sky(tmp / "loop.fits")
+        times.append(time.perf_counter() - t0)
+    return {"min": min(times), "median": float(np.median(times)), "max": max(times),
+            "layers_found": len(est.layers), "boiling_time_s": est.boiling_time_s}
 
 
 def skies(args) -> dict:

@@ -210,6 +210,8 @@ def find_frozen_flow(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across:
     excess = segments_excess.mean(axis=0)
     grid = np.arange(-max_speed_mps, max_speed_mps + 0.5 * speed_step_mps, speed_step_mps)
     vx, vy = (a.ravel() for a in np.meshgrid(grid, grid))
+    within = np.hypot(vx, vy) <= max_speed_mps + 1e-9  # a disc of speeds, not the square's corners
+    vx, vy = vx[within], vy[within]
     n_bins, width_m = psd.shape[0], actuators_across * pitch_m
     half_widths = score_half_widths(vx, vy, f_step, width_m)
     threshold, scale = _null_scores(segments_excess, mode_power, f_step, kx, ky, vx, vy, half_widths,

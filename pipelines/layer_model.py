@@ -138,6 +138,11 @@ REFINE_LAGS_S = (0.1, 0.2, 0.3)
 most modes (``k.(v_i - v_j) tau`` of a cycle or more at 15 m/s between them), short enough that a
 10-60 m/s layer has not crossed the 12 m taper (choice)."""
 
+REFINE_REACH_MPS = 3.0
+"""Farthest a refined wind may move from where the search found it (m/s): twice the largest offset
+measured on known skies (1.5 m/s, the 58 m/s layers); a layer the model moves farther is a false
+detection's or beyond the model (choice)."""
+
 FRACTION_LAGS_S = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
 """Lags (s) at which the layers' shares of the power are fitted: from the loop's lag (2 frames at
 1 kHz), where their decorrelation is the integrator's error, to where they have turned apart
@@ -185,10 +190,12 @@ def refine_winds(model: LayerModel, correlations: np.ndarray, lags_s, velocities
     """The velocities (m/s) that best explain the modes' correlations (lags, modes) at ``lags_s``
     as a sum of frozen layers (each moved in turn, by Nelder-Mead from where it was found). The
     wind-peak search finds a layer 0.3-0.7 m/s too slow: the taper mixes the lower spatial
-    frequencies, which turn more slowly, into each mode's peak; the model holds that mixing."""
+    frequencies, which turn more slowly, into each mode's peak; the model holds that mixing. A wind
+    that would move more than ``REFINE_REACH_MPS`` from where it was found stays as found."""
     from scipy.optimize import minimize
 
-    vs = [np.asarray(v, dtype=float) for v in velocities]
+    found = [np.asarray(v, dtype=float) for v in velocities]
+    vs = list(found)
     columns = [model.correlation(v, lags_s) for v in vs]
     for _ in range(sweeps):
         for j in range(len(vs)):
@@ -197,8 +204,9 @@ def refine_winds(model: LayerModel, correlations: np.ndarray, lags_s, velocities
 
             res = minimize(cost, vs[j], method="Nelder-Mead",
                            options={"xatol": 0.02, "fatol": 1e-7, "initial_simplex": vs[j] + [[0, 0], [0.5, 0], [0, 0.5]]})
-            vs[j] = res.x
-            columns[j] = model.correlation(vs[j], lags_s)
+            if np.hypot(*(res.x - found[j])) <= REFINE_REACH_MPS:  # else no better wind nearby: as found
+                vs[j] = res.x
+                columns[j] = model.correlation(vs[j], lags_s)
     return vs
 
 

@@ -92,8 +92,9 @@ def test_too_short_a_record_is_one_sentence(tmp_path):
 @pytest.mark.slow
 def test_the_layers_of_a_simulated_frozen_flow_sky_are_found(tmp_path):
     """Keck's 21 x 21 DM, two pure frozen-flow layers of known winds (12 m/s to 40 deg, 60 % of
-    the Cn2; 25 m/s to 200 deg, 40 %), 12 s: each found within 1 m/s and 10 deg, r0 within
-    10 %."""
+    the Cn2; 25 m/s to 200 deg, 40 %), 12 s: each found within 1 m/s and 10 deg (measured, refined:
+    0.19 and 0.31 m/s, 0.3 and 0.4 deg), its Cn2 share within 0.05 (0.574 and 0.426), no boiling
+    measured, r0 within 10 % (0.161 m)."""
     import e2e
     from e2e.config import config_from_dict
     from pipelines.sky_estimate import measure_sky
@@ -111,3 +112,5 @@ def test_the_layers_of_a_simulated_frozen_flow_sky_are_found(tmp_path):
         near = [lay for lay in est.layers if abs(lay["speed_mps"] - truth["speed_mps"]) < 1.0
                 and abs((lay["direction_deg"] - truth["direction_deg"] + 180) % 360 - 180) < 10.0]
         assert near, (truth, est.layers)
+        assert near[0]["cn2_fraction"] == pytest.approx(truth["cn2_fraction"], abs=0.05)
+    assert est.boiling_time_s is None or est.boiling_time_s > 5.0
