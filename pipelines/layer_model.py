@@ -138,10 +138,11 @@ REFINE_LAGS_S = (0.1, 0.2, 0.3)
 most modes (``k.(v_i - v_j) tau`` of a cycle or more at 15 m/s between them), short enough that a
 10-60 m/s layer has not crossed the 12 m taper (choice)."""
 
-REFINE_REACH_MPS = 3.0
-"""Farthest a refined wind may move from where the search found it (m/s): twice the largest offset
-measured on known skies (1.5 m/s, the 58 m/s layers); a layer the model moves farther is a false
-detection's or beyond the model (choice)."""
+REFINE_REACH_MPS = 5.0
+"""Farthest a refined wind may move from where the search found it (m/s): beyond the largest
+offset measured on known skies (3.5 m/s: the quickstart's 41.6 m/s layer, found 4.5 deg off in the
+loop's POL); a false detection's wind moves farther (one at 112 m/s was refined to 162), and
+stays as found (choice)."""
 
 FRACTION_LAGS_S = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
 """Lags (s) at which the layers' shares of the power are fitted: from the loop's lag (2 frames at
