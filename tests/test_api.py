@@ -54,6 +54,7 @@ def test_simulate_returns_telemetry_summary_and_psds(run):
 
 
 def test_contrast_gain_of_a_dataset_is_the_report_s(tmp_path):
+    """``pipelines.contrast_gain`` gives the report's gain, and that gain is the curves' own."""
     out = tmp_path / "obs"
     # near the zenith (17 deg of rotation per half): at the tiny config's 4.5 deg the companions at
     # 3 lambda/D are all self-subtracted (throughput 0 to 1e-3) and the gain there can be NaN
@@ -62,5 +63,11 @@ def test_contrast_gain_of_a_dataset_is_the_report_s(tmp_path):
     pair = pipelines.contrast_gain(out, **settings)
     report = pipelines.build_report(out, tmp_path / "report", **settings)
     assert pair.gain_3lod == pytest.approx(report["contrast_gain_3lod"], rel=1e-12, nan_ok=True)
+    # and what it is, from the two curves: their Student-t contrasts' ratio, ln of it interpolated
+    # linearly to 3 lambda/D
+    ratio = pair.integrator.contrast_student / pair.predictor.contrast_student
+    np.testing.assert_allclose(pair.gain, ratio, rtol=1e-12)
+    sep_lod, ok = pair.integrator.sep_px / pair.integrator.lod_px, np.isfinite(np.log(ratio))
+    assert pair.gain_3lod == pytest.approx(np.exp(np.interp(3.0, sep_lod[ok], np.log(ratio[ok]))), rel=1e-9)
     lo, hi = pair.gain_3lod_estimate.interval(0.68)  # ln gain
     assert np.exp(lo) < pair.gain_3lod < np.exp(hi)

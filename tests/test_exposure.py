@@ -14,12 +14,11 @@ PHI = 0.9  # AR(1) coefficient of the complex field per AO frame: intensity rho(
 def speckle_series(rng, n_t, n_pix, phi=PHI):
     """Intensities |a|^2 of ``n_pix`` independent speckles whose complex field is AR(1) with
     coefficient ``phi`` per frame (exponential statistics, mean 1): rho_I(l) = phi^(2 l)."""
+    from scipy.signal import lfilter
+
     noise = (rng.standard_normal((n_t, n_pix)) + 1j * rng.standard_normal((n_t, n_pix))) * np.sqrt((1 - phi ** 2) / 2)
-    a = np.empty((n_t, n_pix), complex)
-    a[0] = (rng.standard_normal(n_pix) + 1j * rng.standard_normal(n_pix)) / np.sqrt(2)
-    for t in range(1, n_t):
-        a[t] = phi * a[t - 1] + noise[t]
-    return np.abs(a) ** 2
+    noise[0] = (rng.standard_normal(n_pix) + 1j * rng.standard_normal(n_pix)) / np.sqrt(2)  # stationary start
+    return np.abs(lfilter([1.0], [1.0, -phi], noise, axis=0)) ** 2
 
 
 def exact_lifetime_frames(phi=PHI):

@@ -174,9 +174,12 @@ def test_too_high_a_gain_is_reported_as_unstable():
 
 
 def test_loop_closes_and_corrects():
-    s = _run({})
-    assert s["strehl_h_median"] > 0.3
-    assert np.isfinite(s["cl_filt_nm_median"])
+    """The same sky with the loop closed and open (gain 0): closed, the true residual falls to less
+    than a third (measured 245 against 1102 nm) and the H-band Strehl from ~0 to 0.4."""
+    closed, open_loop = _run({}), _run({"controller": {"gain": 0.0}})
+    assert closed["residual_nm_median"] < open_loop["residual_nm_median"] / 3
+    assert closed["strehl_h_median"] > 0.3 > 100 * open_loop["strehl_h_median"]
+    assert np.isfinite(closed["cl_filt_nm_median"])
 
 
 def test_telemetry_records_every_frame(tmp_path):

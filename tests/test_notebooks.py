@@ -5,7 +5,10 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
-NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+FOLDER = Path(__file__).resolve().parents[1] / "notebooks"
+NOTEBOOKS = [FOLDER / name for name in ("explore_loop.ipynb", "tiny_campaign.ipynb")]
+"""Every notebook, named: one missing fails its run below, and one not listed fails the test
+that lists them (so none is left unrun)."""
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
@@ -18,8 +21,8 @@ def test_notebook_runs(path, monkeypatch):
     assert not errors
 
 
-def test_there_are_the_two_notebooks():
-    assert {p.name for p in NOTEBOOKS} >= {"explore_loop.ipynb", "tiny_campaign.ipynb"}
+def test_every_notebook_is_run():
+    assert sorted(FOLDER.glob("*.ipynb")) == sorted(NOTEBOOKS)
 
 
 #: what a notebook may import from the project: the API packages and documented helpers

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import vip_hci as vip
 from photutils.aperture import CircularAperture, aperture_photometry
-from scipy import stats
 
 from pipelines import adi, contrast, io, process
 from pipelines.errors import PipelineInputError
@@ -112,10 +111,19 @@ def test_curve_at_vip_resolution_matches_vip_contrast_curve_at_every_sample(naco
 
 
 def test_student_threshold_matches_mawet_2014(naco_curve):
+    """Mawet et al. 2014's threshold at n = floor(2 pi r / FWHM) resolution elements, computed
+    another way (Student's inverse CDF as scipy.special.stdtrit, the 5 sigma false-positive
+    fraction as erfc(5 / sqrt 2) / 2): 34.4 sigma at n = 6 (1 FWHM), 10.7 at 12, 5.37 at 100,
+    and 5 in the Gaussian limit."""
+    from scipy import special
+
+    def mawet(n):
+        return special.stdtrit(n - 1, 1 - 0.5 * special.erfc(5 / np.sqrt(2))) * np.sqrt(1 + 1 / n)
+
     n = np.floor(2 * np.pi * naco_curve.sep_px / FWHM)
-    expected = stats.t.ppf(stats.norm.cdf(5), n - 1) * np.sqrt(1 + 1 / n)
-    np.testing.assert_allclose(naco_curve.sigma_student, expected, rtol=1e-12)
-    np.testing.assert_allclose(contrast.student_sigma(naco_curve.sep_px, FWHM), expected)
+    np.testing.assert_allclose(naco_curve.sigma_student, mawet(n), rtol=1e-9)
+    np.testing.assert_allclose(contrast.student_sigma(np.array([1.0, 2.0, 16.0, 1600.0]) * FWHM, FWHM),
+                               [34.3987, 10.6760, 5.37452, 5.00350], rtol=1e-4)
 
 
 def _inject_and_reduce(cropped, angles, psf, contrast_value, r, theta):

@@ -1,6 +1,7 @@
 """Known-answer tests of the recursive LMMSE predictor (Eqs. 5-7)."""
 import numpy as np
 import pytest
+from scipy import signal
 
 from e2e.control import eof, regressors as reg
 from e2e.control.rlmmse import RLMMSEPredictor
@@ -85,9 +86,9 @@ def test_forgetting_tracks_a_change():
     """AR(1) coefficient jumps from 0.9 to -0.5: lambda = 0.98 (memory ~50 frames) follows it, lambda = 1 does not."""
     rng = np.random.default_rng(2)
     ij = controlled_actuators(3, 1.0)  # 5 actuators
-    w = np.zeros((4000, len(ij)))
-    for t in range(1, len(w)):
-        w[t] = (0.9 if t < 2000 else -0.5) * w[t - 1] + rng.standard_normal(len(ij))
+    kicks = np.vstack([np.zeros(len(ij)), rng.standard_normal((3999, len(ij)))])
+    w = signal.lfilter([1.0], [1.0, -0.9], kicks[:2000], axis=0)
+    w = np.vstack([w, signal.lfilter([1.0], [1.0, 0.5], kicks[2000:], axis=0, zi=-0.5 * w[-1:])[0]])
     forget = feed(RLMMSEPredictor(1, 1, 1.0, ij, forgetting=0.98), w)
     keep = feed(RLMMSEPredictor(1, 1, 1.0, ij, forgetting=1.0), w)
     assert np.all(np.abs(forget.filters[:, 0] + 0.5) < 0.25)  # ~50 effective pairs: s.e. ~0.12
@@ -114,9 +115,8 @@ def test_s1t1_is_the_optimal_scalar_gain(lag):
     rng = np.random.default_rng(3)
     ij = controlled_actuators(5, 2.3)
     phi = np.linspace(-0.6, 0.95, len(ij))  # very different temporal correlation per actuator
-    w = np.zeros((3000, len(ij)))
-    for t in range(1, len(w)):
-        w[t] = phi * w[t - 1] + rng.standard_normal(len(ij))
+    kicks = np.vstack([np.zeros(len(ij)), rng.standard_normal((2999, len(ij)))])
+    w = np.column_stack([signal.lfilter([1.0], [1.0, -p], kicks[:, i]) for i, p in enumerate(phi)])
     rl = feed(RLMMSEPredictor(1, 1, lag, ij, delta=1e-7), w)  # bias and rounding ~1e-10, see above
     target = reg.targets(w, lag)
     ok = ~np.isnan(target[:, 0])

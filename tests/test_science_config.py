@@ -9,7 +9,7 @@ def test_defaults_are_the_paper_exposure():
     cfg = ScienceConfig()
     assert (cfg.itime_s, cfg.coadds, cfg.frame_integration_s) == (0.3, 90, pytest.approx(27.0))
     assert cfg.band == "Lp" and cfg.coronagraph and cfg.vortex_charge == 2 and not cfg.exact
-    assert ObservationConfig().frames_per_controller >= 1
+    assert ObservationConfig().frames_per_controller == 20  # choice: ~10 min of ADI per controller (SOURCES)
     assert TargetConfig().companions == []
 
 
