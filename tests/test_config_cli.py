@@ -15,6 +15,30 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_pwfc(*args, cwd=None):
+    """``pwfc ARGS`` in this process (``e2e.cli.main``), as a finished command: its exit status,
+    stdout and stderr (a subprocess per call cost ~2 s of imports each)."""
+    import contextlib
+    import io
+    import os
+
+    from e2e.cli import main
+
+    out, err, here = io.StringIO(), io.StringIO(), os.getcwd()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(list(args))
+            except SystemExit as stop:  # argparse's usage errors
+                code = stop.code if isinstance(stop.code, int) else 1
+    finally:
+        os.chdir(here)
+    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
+
+
+def run_pwfc_process(*args, cwd=None):
+    """``pwfc ARGS`` as its own process: the entry point as a user's shell runs it."""
     return subprocess.run([sys.executable, "-m", "e2e.cli", *args], capture_output=True, text=True, cwd=cwd,
                           timeout=600)
 
@@ -95,10 +119,11 @@ def test_reference_config_is_valid_and_holds_every_default():
 
 
 def test_validate_command(tmp_path):
-    proc = run_pwfc("validate", str(ROOT / "configs" / "keck_pywfs.toml"))
+    """Through the real entry point (its own process): the exit status and the one line."""
+    proc = run_pwfc_process("validate", str(ROOT / "configs" / "keck_pywfs.toml"))
     assert proc.returncode == 0 and "valid" in proc.stdout
-    proc = run_pwfc("validate", str(ROOT / "configs" / "keck_pywfs.toml"), "--set", "controller.gain=-1")
-    assert proc.returncode == 2 and "controller.gain" in proc.stderr
+    proc = run_pwfc_process("validate", str(ROOT / "configs" / "keck_pywfs.toml"), "--set", "controller.gain=-1")
+    assert proc.returncode == 2 and "controller.gain" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_simulate_writes_telemetry_and_summary(tmp_path):
