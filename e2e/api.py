@@ -53,6 +53,48 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = (), *
 
 
 @dataclass
+class Validated:
+    """What ``pwfc validate`` found in a config file: its configs (one, or a campaign's
+    datasets', each a whole system), their names, and the warnings of the settings allowed but
+    not fit for science (each once)."""
+
+    path: Path
+    configs: list[Config]
+    names: list[str]
+    campaign: bool
+    warnings: list[str]
+
+    def describe(self) -> str:
+        """The one line ``pwfc validate`` prints."""
+        if self.campaign:
+            n = len(self.names)
+            return f"{self.path}: valid campaign of {n} dataset{'s' if n > 1 else ''} ({', '.join(self.names)})."
+        cfg = self.configs[0]
+        return (f"{self.path}: valid (seed {cfg.seed}, controller {cfg.controller.kind}, "
+                f"{cfg.telescope.pupil_pixels}-px pupil, atmosphere {cfg.atmosphere.mode}/{cfg.atmosphere.profile}).")
+
+
+def validate(path: str | Path, overrides: list[str] | tuple[str, ...] = (), **settings) -> Validated:
+    """Check a config or a campaign file, as ``pwfc validate``: a bad value raises
+    :class:`e2e.config.ConfigError` (one sentence naming it); the warnings come back, not printed.
+    ``overrides`` and ``settings`` as :func:`load_config` (a campaign's apply to its shared
+    system)."""
+    from .config import config_warnings
+    from .config.base import read_toml
+    from .config.campaign import load_campaign
+
+    if "dataset" in read_toml(path):  # a campaign: every dataset is a whole system
+        campaign = load_campaign(path, overrides, settings)
+        configs, names = [d.config for d in campaign.datasets], [d.name for d in campaign.datasets]
+    else:
+        configs, names = [_load_config(path, overrides, settings)], []
+    seen: list[str] = []
+    for cfg in configs:
+        seen += [w for w in config_warnings(cfg) if w not in seen]
+    return Validated(Path(path), configs, names, bool(names), seen)
+
+
+@dataclass
 class Run:
     """A closed-loop run: its telemetry (``telemetry.scalars`` per frame, ``telemetry.vectors``
     per actuator in volts), its summary (medians in nm, ratios) and the sampling to read them."""
@@ -221,7 +263,8 @@ def observe(cfg: Config, out: str | Path, raw: bool = False,
 
 
 def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, resume: bool = False,
-                 overrides: list[str] | tuple[str, ...] = (), overwrite: bool = False, **settings) -> dict:
+                 overrides: list[str] | tuple[str, ...] = (), overwrite: bool = False, scheduler: str | None = None,
+                 **settings) -> dict:
     """Run an observing campaign, as ``pwfc run``: every ``[[dataset]]`` (and replica) as a
     Dask task, then ``summary.csv``, each dataset's ``contrast.csv`` and the figures.
 
@@ -242,19 +285,30 @@ def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, 
     overwrite : bool
         Replace an earlier campaign in ``out``: the files its ``manifest.json`` lists are
         removed first, no other file.
+    scheduler : str, optional
+        The address of a running Dask scheduler (``pwfc run --scheduler``) instead of local workers.
 
     Returns
     -------
     dict
         The manifest: ``manifest["datasets"][task]["status"]`` per run.
+
+    The config warnings ``pwfc run`` prints (settings allowed but not fit for science) are
+    issued as :class:`UserWarning`.
     """
     from .campaign import run_campaign as _run_campaign
     from .config.campaign import load_campaign
 
     from pipelines.outputs import API
 
+    import warnings
+
+    checked = validate(path, overrides, **settings)
+    for text in checked.warnings:
+        warnings.warn(text, UserWarning, stacklevel=2)
     campaign = load_campaign(path, overrides, settings)
-    return _run_campaign(campaign, Path(out), workers=workers, resume=resume, overwrite=overwrite, labels=API)
+    return _run_campaign(campaign, Path(out), workers=workers, scheduler=scheduler, resume=resume,
+                         overwrite=overwrite, labels=API)
 
 
 def predictor_config(config: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (),

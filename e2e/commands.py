@@ -1,4 +1,5 @@
-"""Subcommands of ``pwfc`` that run the simulator: ``validate``, ``simulate``."""
+"""Subcommands of ``pwfc`` that run the simulator (``validate``, ``simulate``, ``observe``, ``run``,
+``predict``), each a thin wrapper over its function of the Python API (``e2e/api.py``)."""
 from __future__ import annotations
 
 import argparse
@@ -52,19 +53,12 @@ def load_system(args):
 
 
 def cmd_validate(args) -> int:
-    from .config.base import read_toml
-    from .config.campaign import load_campaign
+    from .api import validate
 
-    if "dataset" in read_toml(args.config):  # a campaign: every dataset is a whole system
-        campaign = load_campaign(args.config, args.overrides)
-        warn([d.config for d in campaign.datasets])
-        n = len(campaign.datasets)
-        print(f"{args.config}: valid campaign of {n} dataset{'s' if n > 1 else ''} "
-              f"({', '.join(d.name for d in campaign.datasets)}).")
-        return 0
-    cfg = load_system(args)
-    print(f"{args.config}: valid (seed {cfg.seed}, controller {cfg.controller.kind}, "
-          f"{cfg.telescope.pupil_pixels}-px pupil, atmosphere {cfg.atmosphere.mode}/{cfg.atmosphere.profile}).")
+    checked = validate(args.config, args.overrides)
+    for text in checked.warnings:
+        print(f"pwfc: warning: {text}", file=sys.stderr)
+    print(checked.describe())
     return 0
 
 

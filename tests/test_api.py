@@ -71,3 +71,33 @@ def test_contrast_gain_of_a_dataset_is_the_report_s(tmp_path):
     assert pair.gain_3lod == pytest.approx(np.exp(np.interp(3.0, sep_lod[ok], np.log(ratio[ok]))), rel=1e-9)
     lo, hi = pair.gain_3lod_estimate.interval(0.68)  # ln gain
     assert np.exp(lo) < pair.gain_3lod < np.exp(hi)
+
+
+def test_validate_is_pwfc_validate(capsys):
+    """``e2e.validate`` gives what ``pwfc validate`` prints: the warnings (returned, not printed) and
+    the one line; a campaign's dataset names; a bad value one sentence."""
+    from e2e.cli import main
+
+    path = ROOT / "configs" / "keck_pywfs.toml"
+    checked = e2e.validate(path, ["wfs.modulation_steps=12"])
+    assert not checked.campaign and any("modulation_steps = 12 undersamples" in w for w in checked.warnings)
+    assert main(["validate", str(path), "--set", "wfs.modulation_steps=12"]) == 0
+    printed = capsys.readouterr()
+    assert printed.out.strip() == checked.describe()
+    assert [line for line in printed.err.splitlines()] == [f"pwfc: warning: {w}" for w in checked.warnings]
+    campaign = e2e.validate(ROOT / "configs" / "quickstart.toml")
+    assert campaign.campaign and campaign.names == ["servo_lag"] and len(campaign.configs) == 1
+    with pytest.raises(ConfigError, match="controller.gain"):
+        e2e.validate(path, **{"controller.gain": -1.0})
+
+
+def test_run_campaign_warns_as_pwfc_run_and_checks_its_folder_first(tmp_path):
+    """The config warnings ``pwfc run`` prints come as UserWarning; an output path pwfc may not
+    write into stops it before any work (here a file of the user's), which stays as it was."""
+    from e2e.errors import FolderError
+
+    mine = tmp_path / "mine.txt"
+    mine.write_text("not pwfc's")
+    with pytest.warns(UserWarning, match="modulation_steps = 12"), pytest.raises(FolderError):
+        e2e.run_campaign(ROOT / "configs" / "quickstart.toml", mine, workers=1, overrides=["wfs.modulation_steps=12"])
+    assert mine.read_text() == "not pwfc's"
