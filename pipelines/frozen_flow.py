@@ -55,8 +55,9 @@ spread of a mode over its neighbours on the finite actuator grid."""
 SCORE_SPREAD = 1.0
 """A candidate of speed |v| is scored over ``|v| x SCORE_SPREAD / (grid width)`` Hz either side of
 -k.v (at least ``PEAK_HALF_WIDTH`` bins): the half-width of the taper's main lobe (1 / width) times
-the speed. Measured (tests/test_frozen_flow.py): scored over ``PEAK_HALF_WIDTH`` alone, the 58 m/s
-layers of the quickstart's sky (11 % and 10 % of its Cn2) are not found; at 1.0 they are."""
+the speed. Measured: in the loop's POL of the quickstart's sky, scored over ``PEAK_HALF_WIDTH``
+alone, none of its 58 m/s layers is found; at 1.0 the two strongest (11 % and 10 % of its Cn2)
+are (on that sky sampled at the actuators one of them is missed: tests/test_layer_model.py)."""
 
 APERTURE_SPREAD = 2.5
 """A found layer's peak is counted, and cleared, over ``|v| x APERTURE_SPREAD / (grid width)`` Hz
@@ -228,14 +229,21 @@ def find_frozen_flow(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across:
         fx, fy = (a.ravel() + b for a, b in zip(np.meshgrid(fine, fine), (vx[best], vy[best])))
         fine_scores = _scores(fraction, f_step, kx, ky, fx, fy, np.full(len(fx), half_widths[best]))
         v = np.array([fx[np.argmax(fine_scores)], fy[np.argmax(fine_scores)]])
-        power = clear_peaks(excess, mirror, -(kx * v[0] + ky * v[1]) / f_step,
-                            max(PEAK_HALF_WIDTH, APERTURE_SPREAD * np.hypot(*v) / width_m / f_step))
+        power = clear_peaks(excess, mirror, *peak_window(v, kx, ky, f_step, width_m))
         layers.append({"vx_mps": float(v[0]), "vy_mps": float(v[1]), "speed_mps": float(np.hypot(*v)),
                        "direction_deg": float(np.degrees(np.arctan2(v[1], v[0])) % 360),
                        "power_fraction": float(np.mean(power / mode_power)),
                        "score": float(scores[best])})
     share = float(sum(layer["power_fraction"] for layer in layers))
     return FrozenFlow(share, layers, f_step, segment_frames, threshold)
+
+
+def peak_window(v_mps, kx: np.ndarray, ky: np.ndarray, f_step_hz: float, width_m: float):
+    """(centre bins per mode, half-width in bins) over which a layer of velocity ``v_mps``'s peaks
+    are counted and cleared: ``-k.v``, and ``APERTURE_SPREAD`` times its speed over the grid's
+    width (at least ``PEAK_HALF_WIDTH`` bins)."""
+    centre = -(kx * v_mps[0] + ky * v_mps[1]) / f_step_hz
+    return centre, max(PEAK_HALF_WIDTH, APERTURE_SPREAD * np.hypot(*v_mps) / width_m / f_step_hz)
 
 
 def clear_peaks(excess: np.ndarray, mirror: np.ndarray, centre_bins: np.ndarray, half_width_bins: float):

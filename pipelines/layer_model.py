@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .frozen_flow import APERTURE_SPREAD, PEAK_HALF_WIDTH, apodizer, clear_peaks, mirror_excess
+from .frozen_flow import apodizer, clear_peaks, mirror_excess, peak_window
 
 FINE = 4
 """Spatial frequencies per mode step in the model's grid (a step of 1 / (4 W), W the grid's
@@ -111,13 +111,6 @@ class LayerModel:
         weights say; measured on the simulator's skies, the decay at k_m finds their boiling
         (0.35 s for 0.3 s, none for frozen flow) where the decay at each k finds none at 0.3 s."""
         return np.exp(-boiling_rate_hz * np.asarray(lags_s, dtype=float)[:, None] * self.boiling_scale_modes)
-
-
-def peak_window(v_mps, kx: np.ndarray, ky: np.ndarray, f_step_hz: float, width_m: float):
-    """(centre bins per mode, half width in bins) over which
-    :func:`pipelines.frozen_flow.find_frozen_flow` counts a layer's peaks."""
-    centre = -(kx * v_mps[0] + ky * v_mps[1]) / f_step_hz
-    return centre, max(PEAK_HALF_WIDTH, APERTURE_SPREAD * np.hypot(*v_mps) / width_m / f_step_hz)
 
 
 def counted_matrix(model: LayerModel, velocities, f_step_hz: float, n_bins: int, width_m: float) -> np.ndarray:

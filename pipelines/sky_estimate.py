@@ -13,7 +13,7 @@ controllable power, and r0.
   (a lower bound on the translating share, docs/SCIENCE.md).
 - **Winds, Cn2 shares, boiling**: against the forward model of :mod:`pipelines.layer_model` (what a
   translating layer puts in each tapered mode), on the modes' correlations ``R_m(tau) / R_m(0)``:
-  each layer's wind refined at 0.1-0.3 s (the search finds them 0.3-1.5 m/s off: the taper
+  each layer's wind refined at 0.1-0.3 s (the search finds them 0.3-3.5 m/s off: the taper
   mixes slower-turning spatial frequencies into each peak); the layers' shares of the power,
   non-negative least squares at 2-200 ms (from the loop's lag, where they make the integrator's
   error, to where they have turned apart), normalised over the layers found (``cn2_fraction``:
@@ -172,8 +172,8 @@ def _model_layers(pol_lit: np.ndarray, ij: np.ndarray, pol, found: list[dict], o
     shares = layer_shares(model, corr[rows["shares"]], seconds["shares"], winds)
     frozen = [model.correlation(v, seconds["boiling"]) for v in winds]
     rate = boiling_fit(model, frozen, seconds["boiling"], corr[rows["boiling"]])
-    others = [boiling_fit(model, frozen, seconds["boiling"], np.delete(corr_blocks, b, axis=0).mean(axis=0)[rows["boiling"]])
-              for b in range(blocks)]
+    others = [boiling_fit(model, frozen, seconds["boiling"],
+                          np.delete(corr_blocks, b, axis=0).mean(axis=0)[rows["boiling"]]) for b in range(blocks)]
     rate_sd = float(np.sqrt((blocks - 1) / blocks * np.sum((np.array(others) - np.mean(others)) ** 2)))
     total = float(shares.sum()) or 1.0
     layers = []
@@ -189,8 +189,9 @@ def _model_layers(pol_lit: np.ndarray, ij: np.ndarray, pol, found: list[dict], o
 
 
 def _set_boiling(est: SkyEstimate, rate_hz: float, sd_hz: float) -> None:
-    """The boiling time and its 68 % interval from the rate (1/s) and its sd; a rate of 0 (or an
-    interval reaching 0) leaves the time (or the interval's upper end) unbounded: None."""
+    """The boiling time and its 68 % interval from the rate (1/s) and its sd; a rate below
+    ``NO_BOILING_RATE_HZ`` (or an interval reaching it) leaves the time (or the interval's end)
+    unbounded: None."""
     to_time = lambda r: None if r < NO_BOILING_RATE_HZ else round(1.0 / r, 3)
     est.boiling_time_s = to_time(rate_hz)
     est.boiling_time_68_s = [to_time(rate_hz + sd_hz), to_time(rate_hz - sd_hz)]
@@ -216,7 +217,8 @@ def atmosphere_toml(est: SkyEstimate, outer_scale_m: float, source: str) -> str:
         lines.append(f"# r0_m {est.r0_note}")
     lines.append(f"outer_scale_m = {outer_scale_m:g}")
     lo, hi = (est.boiling_time_68_s + [None, None])[:2]
-    span = f"68 %: {lo if lo is not None else 0:g} s to {f'{hi:g} s' if hi is not None else 'none'}"
+    span = (f"68 %: {f'{lo:g} s' if lo is not None else f'{1 / NO_BOILING_RATE_HZ:g} s or more'} to "
+            f"{f'{hi:g} s' if hi is not None else 'none'}")
     if est.boiling_time_s is None:
         lines.append(f"frozen_fraction = 1.0            # no boiling measured ({span})")
     else:
