@@ -64,7 +64,7 @@ def test_the_threshold_allows_for_the_overlap_of_segments(monkeypatch):
     excess's own by sqrt(1 + 2 rho (K - 1) / K) = 1.14 over K = 8 half-overlapping segments. On
     slow evolution in place with no frozen flow, the excess's scores, in units of the copies'
     scatter, scatter by 1.21 (measured); with the overlap not allowed for, that sky shows a false
-    layer (best score 6.36 against a threshold of 6.32; 7.18 with it)."""
+    layer (3.9 m/s, score 6.37 against a threshold of 6.13; 6.97 with it)."""
     sky = sampled_sky(AtmosphereConfig(frozen_fraction=0.0, evolution="slow"), seed=2)
     kx, ky, segments = frozen_flow.mode_segments(sky, actuators()[1], N, PITCH, 2048)
     f_step, power = RATE / 2048, segments.mean(axis=0).sum(axis=0)
