@@ -71,12 +71,24 @@ def test_raw_noise_curve_of_white_noise_is_sigma_sqrt_sum_w2():
 
 
 def test_pipelines_never_import_the_simulator():
-    code = ("import sys, pipelines.cli, pipelines.report, pipelines.figures, pipelines.synthetic;"
+    """Every module of ``pipelines``, imported in a fresh process, brings in no ``e2e`` module; and
+    none names ``e2e`` in an import anywhere in its source (a function's own import included)."""
+    import ast
+
+    code = ("import importlib, pkgutil, sys, pipelines;"
+            "[importlib.import_module('pipelines.' + m.name) for m in pkgutil.iter_modules(pipelines.__path__)];"
             "bad = [m for m in sys.modules if m == 'e2e' or m.startswith('e2e.')];"
             "assert not bad, bad")
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
+    sources = sorted((REPO / "pipelines").glob("*.py"))
+    assert len(sources) >= 20
+    for path in sources:
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
+            assert not any(n == "e2e" or n.startswith("e2e.") for n in names), (path.name, names)
 
 
 def test_one_json_writer_writes_valid_json_with_nan_and_numpy(tmp_path):
