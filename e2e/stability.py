@@ -28,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.sparse.linalg import LinearOperator, eigs
 
+from .control.law import at_lag, predictive_command
 from .dm import DeformableMirror
 from .pywfs import PyramidWFS
 
@@ -142,14 +143,6 @@ def integrator_stability(calibration, ctrl, delay_frames: float) -> dict:
     return out
 
 
-def _interpolated(history: np.ndarray, lag_frames: float) -> np.ndarray:
-    """V(t - lag) from ``history[i] = V(t - 1 - i)``, linear between whole frames (as
-    :meth:`e2e.control.pol.CommandHistory.at_lag`)."""
-    n = int(np.floor(lag_frames))
-    f = lag_frames - n
-    return history[n - 1] if f == 0 else (1 - f) * history[n - 1] + f * history[n]
-
-
 def predictive_loop_operator(predict, order: int, lag_frames: float, law: str, mixing: float, gain: float,
                              leak: float, cm: np.ndarray, cm_pol: np.ndarray, d: np.ndarray,
                              delay_frames: float) -> LinearOperator:
@@ -173,16 +166,12 @@ def predictive_loop_operator(predict, order: int, lag_frames: float, law: str, m
         x = np.asarray(x, dtype=float).ravel()
         v_hist = x[:depth * m].reshape(depth, m)
         w_hist = x[depth * m:].reshape(order - 1, m)
-        seen = _interpolated(v_hist, delay_frames)
+        ago = lambda n: v_hist[n - 1]  # v_hist[i] = V(t - 1 - i)
+        seen = at_lag(ago, delay_frames)
         r = loop_gain @ seen
-        w = _interpolated(v_hist, lag_frames) - pol_gain @ seen
+        w = at_lag(ago, lag_frames) - pol_gain @ seen
         v_pred = predict(np.vstack([w_hist[::-1], w[None, :]]))
-        if law == "mix":
-            v = mixing * v_pred + (1 - mixing) * (leak * v_hist[0] - gain * r)
-        elif law == "integral":
-            v = (leak - gain) * v_hist[0] + gain * v_pred
-        else:
-            v = v_pred
+        v = predictive_command(law, v_pred, v_hist[0], r, gain, leak, mixing)
         return np.concatenate([v, v_hist[:-1].ravel(), w, w_hist[:-1].ravel()])
 
     return LinearOperator((size, size), matvec=step, dtype=float)

@@ -104,15 +104,21 @@ class FixedPredictor:
 
 
 def test_control_laws_follow_eqs_8_and_11():
+    """The laws (e2e.control.law, which the loop and its linear model in e2e.stability both call)
+    against the paper's equations written out, with the numbers of one frame: Eq. 8, m = 0.4,
+    g = 0.3, k = 0.99; Eq. 11; pure prediction; and the controller that uses them."""
     from e2e.config import ControllerConfig
+    from e2e.control.law import integrator_command, predictive_command
 
     ij = np.array([[0, 0], [0, 1], [1, 0]])
     r, pol, prev = np.array([0.1, -0.2, 0.3]), np.zeros(3), np.array([1.0, 2.0, -1.0])
     v_pred = np.array([0.5, 0.4, 0.3])
+    np.testing.assert_allclose(integrator_command(prev, r, 0.3, 0.99), [0.96, 2.04, -1.08])
     for law, expected in (
-            ("mix", 0.4 * v_pred + 0.6 * (0.99 * prev - 0.3 * r)),
-            ("integral", (0.99 - 0.3) * prev + 0.3 * v_pred),
+            ("mix", [0.4 * 0.5 + 0.6 * 0.96, 0.4 * 0.4 + 0.6 * 2.04, 0.4 * 0.3 + 0.6 * -1.08]),
+            ("integral", [0.69 * 1.0 + 0.3 * 0.5, 0.69 * 2.0 + 0.3 * 0.4, 0.69 * -1.0 + 0.3 * 0.3]),
             ("open", v_pred)):
+        np.testing.assert_allclose(predictive_command(law, v_pred, prev, r, 0.3, 0.99, 0.4), expected)
         cfg = ControllerConfig(kind="eof", law=law, mixing=0.4, gain=0.3, leak=0.99, order=2, training_frames=10)
         ctrl = PredictiveController(cfg, ij, 1000.0)
         ctrl.enabled, ctrl.predictor = True, FixedPredictor(v_pred)

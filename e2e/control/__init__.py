@@ -15,6 +15,8 @@ from typing import Protocol
 
 import numpy as np
 
+from .law import integrator_command
+
 
 class Controller(Protocol):
     """What the loop needs from a controller: the next DM command from this frame's streams."""
@@ -41,7 +43,7 @@ class LeakyIntegrator:
         self.leak = float(leak)
 
     def step(self, residual_v: np.ndarray, pol_v: np.ndarray, previous_v: np.ndarray) -> np.ndarray:
-        return self.leak * previous_v - self.gain * residual_v
+        return integrator_command(previous_v, residual_v, self.gain, self.leak)
 
 
 def integrator_rejection(freq_hz: np.ndarray, frame_rate_hz: float, gain: float, leak: float,

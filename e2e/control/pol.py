@@ -47,14 +47,11 @@ class CommandHistory(RingBuffer):
         self.count = self.capacity
 
     def at_lag(self, lag_frames: float) -> np.ndarray:
-        """V(t - lag), linear interpolation between V(t-n) and V(t-n-1), n = floor(lag) >= 1."""
-        n = int(np.floor(lag_frames))
-        f = lag_frames - n
-        if n < 1:
-            raise ValueError(f"a lag of {lag_frames} frames needs the command of the current frame")
-        if f == 0:
-            return self.ago(n).copy()
-        return (1 - f) * self.ago(n) + f * self.ago(n + 1)
+        """V(t - lag), linear interpolation between V(t-n) and V(t-n-1), n = floor(lag) >= 1
+        (:func:`e2e.control.law.at_lag`)."""
+        from .law import at_lag
+
+        return at_lag(self.ago, lag_frames)
 
 
 def pol_commands(residual_v: np.ndarray, history: CommandHistory, lag_frames: float) -> np.ndarray:

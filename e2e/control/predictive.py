@@ -30,6 +30,7 @@ import numpy as np
 from ..config.system import ControllerConfig
 from ..errors import UserError
 from .eof import EOFPredictor, FitError
+from .law import integrator_command, predictive_command
 from .pol import RingBuffer
 from .regressors import lag_frames
 from .rlmmse import RLMMSEPredictor
@@ -118,16 +119,11 @@ class PredictiveController:
         c = self.cfg
         closed = c.train_on == "closed_loop"
         self.observe(residual_v, pol_v)
-        integrator = c.leak * previous_v - c.gain * residual_v
         if not self.enabled:
-            return integrator
+            return integrator_command(previous_v, residual_v, c.gain, c.leak)
         predicted = self._prediction()
         v_pred = previous_v - predicted if closed else predicted
-        if c.law == "mix":
-            return c.mixing * v_pred + (1.0 - c.mixing) * integrator
-        if c.law == "integral":
-            return (c.leak - c.gain) * previous_v + c.gain * v_pred
-        return v_pred
+        return predictive_command(c.law, v_pred, previous_v, residual_v, c.gain, c.leak, c.mixing)
 
 
 def make_controller(cfg: ControllerConfig, actuator_ij: np.ndarray, frame_rate_hz: float,
