@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .law import at_lag
+
 
 class RingBuffer:
     """The latest ``capacity`` vectors of one stream (float32), oldest first when read."""
@@ -49,8 +51,6 @@ class CommandHistory(RingBuffer):
     def at_lag(self, lag_frames: float) -> np.ndarray:
         """V(t - lag), linear interpolation between V(t-n) and V(t-n-1), n = floor(lag) >= 1
         (:func:`e2e.control.law.at_lag`)."""
-        from .law import at_lag
-
         return at_lag(self.ago, lag_frames)
 
 
