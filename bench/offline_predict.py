@@ -176,12 +176,19 @@ def skies(args) -> dict:
     return result
 
 
+def true_layers(cfg) -> list[dict]:
+    """The layers ``cfg``'s atmosphere simulates: wind (m/s, deg) and Cn2 share."""
+    from e2e.atmosphere import layer_specs
+
+    return [{"speed_mps": lay.speed_mps, "direction_deg": lay.direction_deg, "cn2_fraction": lay.cn2_fraction}
+            for lay in layer_specs(cfg.atmosphere)]
+
+
 def layers(args) -> dict:
     """``pwfc sky`` on simulated AOT files of known skies (full-size system, 12 modulation points):
     two pure frozen-flow layers (tests/test_sky_estimate.py's), and KAON 303's seven on the
     default sky; true against estimated."""
     import e2e
-    from e2e.atmosphere import layer_specs
     from e2e.config import config_from_dict
     from pipelines.sky_estimate import measure_sky
 
@@ -199,8 +206,7 @@ def layers(args) -> dict:
             run.write_aot(path)
             t0 = time.perf_counter()
             est = measure_sky(path)
-            out[name] = {"true_layers": [{"speed_mps": lay.speed_mps, "direction_deg": lay.direction_deg,
-                                          "cn2_fraction": lay.cn2_fraction} for lay in layer_specs(cfg.atmosphere)],
+            out[name] = {"true_layers": true_layers(cfg),
                          "true_r0_m": 0.16, "frozen_share_configured": cfg.atmosphere.frozen_fraction,
                          "estimated_layers": est.layers, "estimated_frozen_share": est.frozen_share,
                          "estimated_r0_m": est.r0_m, "sky_seconds": time.perf_counter() - t0,
@@ -221,7 +227,6 @@ def resim(args) -> dict:
     import e2e
     from e2e.config import config_from_dict
     from e2e.config.base import read_toml
-    from e2e.atmosphere import layer_specs
     from e2e.config.campaign import load_campaign
     from pipelines.sky_estimate import measure_sky
 
@@ -247,8 +252,7 @@ def resim(args) -> dict:
         for name in ("original", *runs):
             s = e2e.predict(tmp / f"{name}.fits", None, qs).summary
             out[name] = {k: s[k] for k in ("gain", "gain_lo", "gain_hi", "rms_hold_nm", "rms_pred_nm")}
-        out["true_atmosphere"] = {"layers": [{"speed_mps": lay.speed_mps, "direction_deg": lay.direction_deg,
-                                              "cn2_fraction": lay.cn2_fraction} for lay in layer_specs(cfg.atmosphere)],
+        out["true_atmosphere"] = {"layers": true_layers(cfg),
                                   "r0_m": cfg.atmosphere.r0_m, "boiling_time_s": cfg.atmosphere.boiling_time_s,
                                   "frozen_fraction": cfg.atmosphere.frozen_fraction}
         out["measured_atmosphere"] = measured

@@ -79,7 +79,7 @@ def validate(path: str | Path, overrides: list[str] | tuple[str, ...] = (), **se
     :class:`e2e.config.ConfigError` (one sentence naming it); the warnings come back, not printed.
     ``overrides`` and ``settings`` as :func:`load_config` (a campaign's apply to its shared
     system)."""
-    from .config import config_warnings
+    from .config import distinct_warnings
     from .config.base import read_toml
     from .config.campaign import load_campaign
 
@@ -88,10 +88,7 @@ def validate(path: str | Path, overrides: list[str] | tuple[str, ...] = (), **se
         configs, names = [d.config for d in campaign.datasets], [d.name for d in campaign.datasets]
     else:
         configs, names = [_load_config(path, overrides, settings)], []
-    seen: list[str] = []
-    for cfg in configs:
-        seen += [w for w in config_warnings(cfg) if w not in seen]
-    return Validated(Path(path), configs, names, bool(names), seen)
+    return Validated(Path(path), configs, names, bool(names), distinct_warnings(configs))
 
 
 @dataclass
@@ -303,10 +300,11 @@ def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, 
 
     import warnings
 
-    checked = validate(path, overrides, **settings)
-    for text in checked.warnings:
-        warnings.warn(text, UserWarning, stacklevel=2)
+    from .config import distinct_warnings
+
     campaign = load_campaign(path, overrides, settings)
+    for text in distinct_warnings([d.config for d in campaign.datasets]):
+        warnings.warn(text, UserWarning, stacklevel=2)
     return _run_campaign(campaign, Path(out), workers=workers, scheduler=scheduler, resume=resume,
                          overwrite=overwrite, labels=API)
 

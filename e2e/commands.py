@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from .config import config_warnings, load_config
+from .config import distinct_warnings, load_config
 from .io import OutputFolder, atomic_write_json
 
 
@@ -38,10 +38,7 @@ def output_folder(args, command: str):
 
 def warn(configs) -> None:
     """Print each distinct warning of the configs (allowed settings not fit for science) on stderr."""
-    seen = []
-    for cfg in configs:
-        seen += [w for w in config_warnings(cfg) if w not in seen]
-    for text in seen:
+    for text in distinct_warnings(configs):
         print(f"pwfc: warning: {text}", file=sys.stderr)
 
 
@@ -56,8 +53,7 @@ def cmd_validate(args) -> int:
     from .api import validate
 
     checked = validate(args.config, args.overrides)
-    for text in checked.warnings:
-        print(f"pwfc: warning: {text}", file=sys.stderr)
+    warn(checked.configs)
     print(checked.describe())
     return 0
 

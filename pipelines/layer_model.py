@@ -150,6 +150,11 @@ BOILING_RATES_HZ = np.concatenate([[0.0], np.geomspace(1 / 30, 20, 40)])
 """Boiling rates searched, ``1 / boiling_time_s``: none (frozen flow), then 30 s to 50 ms."""
 
 
+def lags_in_frames(lags_s, frame_rate_hz: float) -> np.ndarray:
+    """``lags_s`` as whole frames at ``frame_rate_hz`` (rounded, at least 1, each once, sorted)."""
+    return np.unique(np.maximum(1, np.rint(np.asarray(lags_s) * frame_rate_hz).astype(int)))
+
+
 def mode_correlations(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: int, pitch_m: float,
                       lags_frames, blocks: int = 1) -> np.ndarray:
     """(blocks, lags, modes) complex: ``R_m(tau) / R_m(0)`` of the tapered Fourier modes of
@@ -183,8 +188,9 @@ def unexplained(columns, data) -> float:
 def refine_winds(model: LayerModel, correlations: np.ndarray, lags_s, velocities, sweeps: int = 2) -> list:
     """The velocities (m/s) that best explain the modes' correlations (lags, modes) at ``lags_s``
     as a sum of frozen layers (each moved in turn, by Nelder-Mead from where it was found). The
-    wind-peak search finds a layer 0.3-0.7 m/s too slow: the taper mixes the lower spatial
-    frequencies, which turn more slowly, into each mode's peak; the model holds that mixing. A wind
+    wind-peak search finds a layer 0.3-3.5 m/s off (the ground layer too slow): the taper mixes the
+    lower spatial frequencies, which turn more slowly, into each mode's peak; the model holds that
+    mixing. A wind
     that would move more than ``REFINE_REACH_MPS`` from where it was found stays as found."""
     from scipy.optimize import minimize
 

@@ -41,8 +41,8 @@ import numpy as np
 
 from .errors import PipelineInputError
 from .frozen_flow import find_frozen_flow
-from .layer_model import (BOILING_LAGS_S, FRACTION_LAGS_S, REFINE_LAGS_S, LayerModel, boiling_fit, layer_shares,
-                          mode_correlations, refine_winds)
+from .layer_model import (BOILING_LAGS_S, FRACTION_LAGS_S, REFINE_LAGS_S, LayerModel, boiling_fit, lags_in_frames,
+                          layer_shares, mode_correlations, refine_winds)
 from .pol_input import ModalBasis, check_basis
 
 R0_MODES = (2, 50)
@@ -151,15 +151,11 @@ def estimate_sky(pol, outer_scale_m: float = 20.0, segment_frames: int = 2048, s
     return est
 
 
-def _lag_frames(lags_s, frame_rate_hz: float) -> np.ndarray:
-    return np.unique(np.maximum(1, np.rint(np.asarray(lags_s) * frame_rate_hz).astype(int)))
-
-
 def _model_layers(pol_lit: np.ndarray, ij: np.ndarray, pol, found: list[dict], outer_scale_m: float):
     """(layers with refined winds and Cn2 shares, boiling rate 1/s, its jackknife sd) from the
     modes' correlations against :class:`pipelines.layer_model.LayerModel`'s (module docstring)."""
     rate_hz = pol.frame_rate_hz
-    sets = {name: _lag_frames(lags, rate_hz) for name, lags in
+    sets = {name: lags_in_frames(lags, rate_hz) for name, lags in
             (("refine", REFINE_LAGS_S), ("shares", FRACTION_LAGS_S), ("boiling", BOILING_LAGS_S))}
     every = np.unique(np.concatenate(list(sets.values())))
     blocks = int(np.clip(len(pol_lit) // (5 * every[-1]), 2, BOILING_BLOCKS))

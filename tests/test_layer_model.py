@@ -35,7 +35,7 @@ def kaon_frozen():
 
 
 def lags(name: str) -> np.ndarray:
-    return np.unique(np.rint(np.asarray(getattr(lm, name)) * RATE).astype(int))
+    return lm.lags_in_frames(getattr(lm, name), RATE)
 
 
 def correlations(sky, name: str) -> np.ndarray:

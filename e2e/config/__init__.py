@@ -20,7 +20,7 @@ from .system import (POL_BUFFER_FRAMES, AtmosphereConfig, CalibrationConfig, Con
 
 __all__ = [
     "burn_in_frames", "require_observable",
-    "Config", "ConfigError", "load_config", "config_from_dict", "config_warnings", "eof_regressors", "AtmosphereConfig", "CalibrationConfig",
+    "Config", "ConfigError", "load_config", "config_from_dict", "config_warnings", "distinct_warnings", "eof_regressors", "AtmosphereConfig", "CalibrationConfig",
     "ControllerConfig", "DMConfig", "LoopConfig", "TelescopeConfig", "VibrationConfig", "WFSConfig",
     "POL_BUFFER_FRAMES", "ObservationConfig", "ScienceConfig", "TargetConfig", "CompanionConfig",
 ]
@@ -185,6 +185,15 @@ def config_warnings(cfg: Config) -> list[str]:
                        f"regressor ({p}): expect the prediction error to exceed its optimum by about "
                        f"p / (l - p) = {p / (ctrl.training_frames - p):.0%} (overfitting).")
     return out
+
+
+def distinct_warnings(configs) -> list[str]:
+    """The :func:`config_warnings` of several configs (a campaign's datasets), each once, in order."""
+    seen: list[str] = []
+    for cfg in configs:
+        seen += [w for w in config_warnings(cfg) if w not in seen]
+    return seen
+
 
 
 def config_from_dict(data: dict, source: str = "", overrides: list[str] | tuple[str, ...] = (),
