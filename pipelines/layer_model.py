@@ -140,7 +140,8 @@ stays as found (choice)."""
 FRACTION_LAGS_S = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
 """Lags (s) at which the layers' shares of the power are fitted: from the loop's lag (2 frames at
 1 kHz), where their decorrelation is the integrator's error, to where they have turned apart
-(choice: the bench, bench/results/offline_predict_resim.json, shows what each range gives)."""
+(choice; docs/SCIENCE.md, "What telemetry says", gives what the shares fitted otherwise do to
+the copy's gain)."""
 
 BOILING_LAGS_S = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6)
 """Lags (s) at which the layers' correlation is compared with the model's for the boiling: up to
