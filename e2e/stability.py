@@ -178,8 +178,11 @@ def predictive_loop_operator(predict, order: int, lag_frames: float, law: str, m
 
 
 def operator_spectral_radius(operator: LinearOperator, tol: float = 1e-6) -> float:
-    """Largest eigenvalue modulus of a linear operator (ARPACK, a few eigenvalues)."""
-    values = eigs(operator, k=4, which="LM", return_eigenvectors=False, tol=tol, maxiter=20000)
+    """Largest eigenvalue modulus of a linear operator (ARPACK, a few eigenvalues), from a fixed
+    start vector so that the same operator gives the same value, to the last bit, on every run
+    (ARPACK's own start is random: two runs differed by 3e-7)."""
+    start = np.random.default_rng(0).standard_normal(operator.shape[0])
+    values = eigs(operator, k=4, which="LM", return_eigenvectors=False, tol=tol, maxiter=20000, v0=start)
     return float(np.max(np.abs(values)))
 
 

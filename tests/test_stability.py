@@ -280,3 +280,4 @@ def test_predictive_loop_radius_equals_the_dense_eigenvalues_and_flags_an_unstab
         radius = operator_spectral_radius(op)
         assert radius == pytest.approx(spectral_radius(dense), rel=1e-6)
         assert (radius < 1.0) == stable, (scale, radius)
+        assert operator_spectral_radius(op) == radius  # reproducible to the last bit (ARPACK's start fixed)
