@@ -107,7 +107,7 @@ class HcipyLoop:
         image = np.asarray(power.shaped).reshape(m, b, m, b).sum(axis=(1, 3))
         image *= system.wfs.photons_per_frame / max(image.sum(), 1e-30)  # the same photon budget as ours
         slopes = system.wfs.slopes_from_image(system.wfs.add_noise(image, self.rng))
-        r = system.cm @ (slopes - system.calibration.s_ref).astype(np.float32)
+        r = system.cm @ (slopes - system.s_ref).astype(np.float32)
         self.command = cfg.controller.leak * self.command - cfg.controller.gain * r
         self.history = self.history[1:] + [self.command.copy()]
 

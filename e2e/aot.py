@@ -98,7 +98,7 @@ def aot_system(telemetry, system, cfg, summary: dict):
         "PyWFS", source=star, n_sides=4, dimensions=2, n_valid_subapertures=n_sub,
         wavelength=cfg.wfs.wavelength_m,
         measurements=_image(aotpy, "slopes", slopes.reshape(len(rows), 2, n_sub), time=time),
-        ref_measurements=_image(aotpy, "reference slopes", system.calibration.s_ref.reshape(2, n_sub)))
+        ref_measurements=_image(aotpy, "reference slopes", system.s_ref.reshape(2, n_sub)))
     ij = system.dm.actuator_ij
     centre = (cfg.dm.actuators_across - 1) / 2
     dm = aotpy.DeformableMirror(

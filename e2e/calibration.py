@@ -198,18 +198,29 @@ def fourier_gain_operator(actuator_ij: np.ndarray, actuators_across: int, pitch_
     return filtered[:, actuator_ij[:, 0], actuator_ij[:, 1]].T  # column i: response to actuator i
 
 
-@dataclass
+@dataclass(frozen=True)
 class Calibration:
-    """Interaction and command matrices of one system configuration."""
+    """Interaction and command matrices of one system configuration, measured once and never
+    changed: its fields cannot be reassigned and its arrays are read only. ``s_ref`` is the PyWFS's
+    slopes of a flat wavefront; the loop's own reference (an NCPA encoded in it) is the system's,
+    :meth:`e2e.system.AOSystem.with_reference`."""
 
     m2c: np.ndarray  # (m, n_modes) volts per nm RMS of each mode
     im: np.ndarray  # (n_slopes, n_modes) slopes per nm of mode
     reconstructor: np.ndarray  # (n_modes, n_slopes) nm of each mode per slope: pinv(IM)
-    s_ref: np.ndarray  # (n_slopes,) reference slopes
+    s_ref: np.ndarray  # (n_slopes,) slopes of a flat wavefront
     key: str
     mode_frequency_lod: np.ndarray  # (n_modes,) spatial frequency of each mode (lambda/D)
     basis: str = "zernike"  # calibration.basis
     mode_variance: np.ndarray | None = None  # (n_modes,) KL: turbulence variance relative to tip's
+
+    def __post_init__(self):
+        for name in ("m2c", "im", "reconstructor", "s_ref", "mode_frequency_lod", "mode_variance"):
+            value = getattr(self, name)
+            if value is not None:
+                value = np.array(value)  # its own copy, read only
+                value.flags.writeable = False
+                object.__setattr__(self, name, value)
 
     @property
     def num_modes(self) -> int:
@@ -274,12 +285,11 @@ def calibration_key(parts: dict) -> str:
 
 
 def calibrate(wfs: PyramidWFS, dm: DeformableMirror, pupil_grid: hcipy.Grid, diameter_m: float,
-              cfg: CalibrationConfig, reference_opd_m: np.ndarray | None = None, key_parts: dict | None = None,
-              aperture: np.ndarray | None = None) -> Calibration:
+              cfg: CalibrationConfig, key_parts: dict | None = None, aperture: np.ndarray | None = None) -> Calibration:
     """Push-pull calibration (noise-free) of ``cfg.calibrated_modes`` modes of ``cfg.basis``
     (clamped to the modes that exist), cached. ``aperture`` (the pupil's transmission on
-    ``pupil_grid``; default the WFS's) is the metric of the KL modes. ``reference_opd_m`` is the
-    WFS-path OPD whose slopes become S_ref (default flat)."""
+    ``pupil_grid``; default the WFS's) is the metric of the KL modes. S_ref is the slopes of a flat
+    wavefront (a reference wavefront is the system's, :meth:`e2e.system.AOSystem.with_reference`)."""
     key = calibration_key({"calibration": cfg.model_dump(), **(key_parts or {})})
     path = cache_dir() / f"calibration-{key}.npz"
     if cfg.cache and path.exists():
@@ -292,7 +302,7 @@ def calibrate(wfs: PyramidWFS, dm: DeformableMirror, pupil_grid: hcipy.Grid, dia
             return cal
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # e.g. a truncated file
             log.warning("unreadable calibration cache %s; recalibrating", path)
-    cal = _measure(wfs, dm, pupil_grid, diameter_m, cfg, reference_opd_m, key,
+    cal = _measure(wfs, dm, pupil_grid, diameter_m, cfg, key,
                    wfs.amplitude.ravel() ** 2 if aperture is None else aperture)
     if cfg.cache:
         extra = {} if cal.mode_variance is None else {"mode_variance": cal.mode_variance}
@@ -325,7 +335,7 @@ def _modes(dm: DeformableMirror, pupil_grid: hcipy.Grid, diameter_m: float, cfg:
 
 
 def _measure(wfs: PyramidWFS, dm: DeformableMirror, pupil_grid: hcipy.Grid, diameter_m: float,
-             cfg: CalibrationConfig, reference_opd_m: np.ndarray | None, key: str, aperture: np.ndarray) -> Calibration:
+             cfg: CalibrationConfig, key: str, aperture: np.ndarray) -> Calibration:
     n = int(pupil_grid.shape[0])
     m2c, frequency, variance = _modes(dm, pupil_grid, diameter_m, cfg, aperture)
     zero = np.zeros((n, n))
@@ -334,8 +344,5 @@ def _measure(wfs: PyramidWFS, dm: DeformableMirror, pupil_grid: hcipy.Grid, diam
         opd = dm.opd_m(m2c[:, i] * cfg.poke_nm).reshape(n, n)
         im[:, i] = (wfs.measure(zero + opd) - wfs.measure(zero - opd)) / (2 * cfg.poke_nm)
     reconstructor = np.linalg.pinv(im, rcond=cfg.effective_rcond)
-    # S_ref: the slopes of the WFS-path wavefront that leaves the science path best corrected
-    # (minus the DM-correctable part of the NIRC2 NCPA), as the RTC's reference slopes encode it
-    reference = zero if reference_opd_m is None else np.asarray(reference_opd_m).reshape(n, n)
-    s_ref = wfs.measure(reference)
+    s_ref = wfs.measure(zero)
     return Calibration(m2c, im, reconstructor, s_ref, key, frequency, cfg.basis, variance)

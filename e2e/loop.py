@@ -85,7 +85,7 @@ class ClosedLoop:
         self.set_command_matrix(system.cm)
         self.listeners: list = []  # predictors in training: they see every frame's r and POL
         self._wfs_opd = np.zeros((system.n, system.n), dtype=np.float32)
-        self._s_ref = system.calibration.s_ref.astype(np.float32)
+        self._s_ref = system.s_ref.astype(np.float32)
         self.residual_opd_m = np.zeros(system.n * system.n)
         self._diverging = 0
         self.residual_v = np.zeros(m, np.float32)

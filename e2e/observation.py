@@ -96,11 +96,9 @@ class Observation:
         self.span_s, self.period_s = sc.exposure_span_s, sc.frame_period_s
         obs = cfg.observation
         self.n_total_frames = 2 * obs.frames_per_controller + obs.drop_frames
-        self.system = build_system(cfg)
-        self.camera = ScienceCamera.from_config(sc, cfg.target, self.system.grid,
-                                                self.system.aperture, rng_for(cfg.seed, "science"))
-        self.system.calibration.s_ref = self.system.wfs.measure(
-            reference_opd(cfg, self.system, self.camera).reshape(self.system.n, self.system.n))
+        flat = build_system(cfg)
+        self.camera = ScienceCamera.from_config(sc, cfg.target, flat.grid, flat.aperture, rng_for(cfg.seed, "science"))
+        self.system = flat.with_reference(reference_opd(cfg, flat, self.camera))  # S_ref encodes the NCPA
         self.settle_frames = settle_frames(cfg)
         self.predictor = make_controller(cfg.predictor, self.system.dm.actuator_ij, cfg.wfs.frame_rate_hz,
                                          skip_frames=self.settle_frames)

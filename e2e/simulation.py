@@ -141,7 +141,7 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
         swap = (trainee, system.calibration.command_matrix(cfg.predictor))
     telemetry = Telemetry(n_frames, system.dm.num_actuators, cfg.loop.save_vectors, cfg.loop.vector_decimation,
                           telemetry_header(cfg, system, controller_name, loop.pol_lag_frames),
-                          actuator_ij=system.dm.actuator_ij, slopes_width=len(system.calibration.s_ref) if keep_slopes else 0)
+                          actuator_ij=system.dm.actuator_ij, slopes_width=len(system.s_ref) if keep_slopes else 0)
     predictor_object = swap[0] if swap else controller
 
     def maybe_swap(lp: ClosedLoop) -> None:

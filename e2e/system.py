@@ -1,7 +1,7 @@
 """Builds the AO system of a config: Keck pupil, DM, PyWFS and the RTC calibration."""
 from __future__ import annotations
 
-import hashlib
+import dataclasses
 import logging
 from dataclasses import dataclass
 from functools import cached_property
@@ -19,9 +19,10 @@ from .telescope import KECK_DIAMETER_M, keck_aperture, make_pupil_grid, segment_
 log = logging.getLogger(__name__)
 
 
-@dataclass
+@dataclass(frozen=True)
 class AOSystem:
-    """The fixed parts of the Keck II AO system of one config."""
+    """The fixed parts of the Keck II AO system of one config. Immutable: a system with another
+    reference wavefront is a new one (:meth:`with_reference`), passed to the loop that uses it."""
 
     config: Config
     grid: hcipy.Grid
@@ -32,6 +33,16 @@ class AOSystem:
     calibration: Calibration
     cm: np.ndarray  # (m, n_slopes) controller command matrix
     static_opd_m: np.ndarray  # (n_support,) segment pistons
+    s_ref: np.ndarray  # (n_slopes,) the loop's reference slopes S_ref (Eq. 1's CM [S(t) - S_ref])
+
+    def with_reference(self, reference_opd_m: np.ndarray) -> "AOSystem":
+        """This system with S_ref the PyWFS's slopes of ``reference_opd_m`` (the WFS-path OPD, m,
+        full pupil grid), e.g. minus the DM-correctable part of the NIRC2 NCPA, as the RTC's
+        reference slopes encode it (:func:`e2e.observation.reference_opd`)."""
+        reference = np.asarray(reference_opd_m, dtype=float).reshape(self.n, self.n)
+        s_ref = self.wfs.measure(reference)
+        s_ref.flags.writeable = False
+        return dataclasses.replace(self, s_ref=s_ref)
 
     @property
     def n(self) -> int:
@@ -57,27 +68,21 @@ class AOSystem:
         return zonal_interaction_matrix(self.wfs, self.dm)
 
 
-def _calibration_key_parts(cfg: Config, reference_opd_m: np.ndarray | None) -> dict:
+def _calibration_key_parts(cfg: Config) -> dict:
     wfs = cfg.wfs.model_dump(exclude={"guide_star_mag_h", "throughput", "read_noise_e", "photon_noise",
                                       "fft_workers", "frame_rate_hz"})
-    ref = "flat" if reference_opd_m is None else hashlib.sha256(
-        np.ascontiguousarray(reference_opd_m, dtype=np.float64).tobytes()).hexdigest()[:16]
-    return {"telescope": cfg.telescope.model_dump(), "wfs": wfs, "dm": cfg.dm.model_dump(), "reference": ref}
+    return {"telescope": cfg.telescope.model_dump(), "wfs": wfs, "dm": cfg.dm.model_dump(), "reference": "flat"}
 
 
-def build_system(cfg: Config, reference_opd_m: np.ndarray | None = None) -> AOSystem:
-    """Pupil, DM, PyWFS, calibration (cached) and the controller's CM for ``cfg``.
-
-    ``reference_opd_m`` (full pupil grid, m) is the WFS-path wavefront whose slopes are S_ref
-    (e.g. minus the DM-correctable part of the NIRC2 NCPA); default flat.
-    """
+def build_system(cfg: Config) -> AOSystem:
+    """Pupil, DM, PyWFS, calibration (cached) and the controller's CM for ``cfg``; S_ref the slopes
+    of a flat wavefront (another reference: :meth:`AOSystem.with_reference`)."""
     grid = make_pupil_grid(cfg.telescope.pupil_pixels, KECK_DIAMETER_M)
     aperture = np.asarray(keck_aperture(grid), dtype=float)
     support = np.flatnonzero(aperture > 0)
     dm = DeformableMirror(cfg.dm, grid, aperture)
     wfs = PyramidWFS(cfg.wfs, grid, aperture)
-    cal = calibrate(wfs, dm, grid, KECK_DIAMETER_M, cfg.calibration, reference_opd_m,
-                    _calibration_key_parts(cfg, reference_opd_m), aperture)
+    cal = calibrate(wfs, dm, grid, KECK_DIAMETER_M, cfg.calibration, _calibration_key_parts(cfg), aperture)
     cm = cal.command_matrix(cfg.controller)
     pistons = segment_piston_opd(grid, cfg.telescope.segment_piston_rms_nm, rng_for(cfg.seed, "segments"))
-    return AOSystem(cfg, grid, aperture, support, dm, wfs, cal, cm, np.asarray(pistons)[support])
+    return AOSystem(cfg, grid, aperture, support, dm, wfs, cal, cm, np.asarray(pistons)[support], cal.s_ref)

@@ -217,3 +217,26 @@ def test_dm_commands_clip_at_the_stroke(tiny_system):
     one = np.zeros(dm.num_actuators)
     one[dm.num_actuators // 2] = 1.0
     assert dm.opd_m(one).max() == pytest.approx(dm.cfg.volts_to_opd_um * 1e-6, rel=1e-3)
+
+
+def test_the_calibration_and_the_system_cannot_be_changed_in_place_and_a_reference_makes_a_new_system(tiny_system):
+    """State passed, not patched: the calibration's fields and arrays are read only, and a system
+    with a reference wavefront is a new system whose S_ref is the PyWFS's slopes of it, the
+    original keeping the flat one."""
+    import dataclasses
+
+    s = tiny_system
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.calibration.s_ref = np.zeros_like(s.calibration.s_ref)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.s_ref = np.zeros_like(s.s_ref)
+    with pytest.raises(ValueError):
+        s.calibration.reconstructor[0, 0] = 1.0
+    assert np.array_equal(s.s_ref, s.calibration.s_ref)
+    n = s.n
+    reference = s.dm.opd_m(s.calibration.m2c[:, 3] * 20.0)  # 20 nm of one mode
+    shifted = s.with_reference(reference)
+    assert shifted is not s and shifted.calibration is s.calibration
+    assert np.array_equal(shifted.s_ref, s.wfs.measure(reference.reshape(n, n)))
+    assert np.array_equal(s.s_ref, s.calibration.s_ref)  # the original keeps its flat reference
+    assert np.abs(shifted.s_ref - s.s_ref).max() > 1e-3 * np.abs(s.calibration.im[:, 3]).max()

@@ -318,3 +318,18 @@ def test_exposure_frames_have_the_statistics_of_the_exact_mode(tmp_path):
     assert halo_expo / halo_exact == pytest.approx(1.0, abs=0.10)
     assert var_expo / var_exact == pytest.approx(1.0, abs=0.15)
     assert abs(var_seg / var_exact - 1.0) > 0.2
+
+
+@pytest.mark.parametrize("calibrated", [True, False])
+def test_an_observation_passes_the_ncpa_reference_to_its_loop_in_a_new_system(tmp_path, calibrated):
+    """The NCPA reference is passed (AOSystem.with_reference), not patched into a shared
+    calibration: with ``ncpa_calibrated`` the loop's system has S_ref = the slopes of minus the
+    NCPA's controlled part and the calibration keeps the flat one; without, S_ref is flat."""
+    from e2e.observation import Observation, reference_opd
+
+    obs = Observation(tiny_observation(science={"ncpa_calibrated": calibrated}), tmp_path)
+    system, flat = obs.system, obs.system.calibration.s_ref
+    assert obs.loop.system is system
+    expected = system.wfs.measure(reference_opd(obs.cfg, system, obs.camera).reshape(system.n, system.n))
+    assert np.array_equal(system.s_ref, expected)
+    assert (np.abs(system.s_ref - flat).max() > 1e-3) == calibrated
