@@ -12,7 +12,7 @@
 
 Every function checks its input as the CLI does: a bad value raises
 :class:`e2e.config.ConfigError` with one sentence naming it, an output folder pwfc may not
-write into :class:`e2e.errors.FolderError` (``pipelines.outputs``: pwfc never deletes or
+write into :class:`e2e.errors.FolderError` (``pwfc_files.folders``: pwfc never deletes or
 overwrites a file it did not write).
 """
 from __future__ import annotations
@@ -244,7 +244,7 @@ def observe(cfg: Config, out: str | Path, raw: bool = False,
     dict
         The dataset's summary (also ``out/summary.json``; ``out/manifest.json`` lists the files).
     """
-    from pipelines.outputs import API
+    from pwfc_files.folders import API
 
     from .io import OutputFolder
     from .observation import observe as _observe
@@ -296,7 +296,7 @@ def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, 
     from .campaign import run_campaign as _run_campaign
     from .config.campaign import load_campaign
 
-    from pipelines.outputs import API
+    from pwfc_files.folders import API
 
     import warnings
 
@@ -355,7 +355,7 @@ def predict(telemetry: str | Path, out: str | Path | None = None, config: str | 
         ``summary`` (``rms_hold_nm``, ``rms_pred_nm``, ``gain``, ``gain_lo``, ``gain_hi``,
         ``train_frames``, ``test_frames``, ``spatial_bands``, ``temporal_bands``...) and the PSDs.
     """
-    from pipelines.outputs import API
+    from pwfc_files.folders import API
     from pipelines.pol_input import read_pol
 
     from .io import OutputFolder

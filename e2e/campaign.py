@@ -8,7 +8,7 @@ and renamed into ``DIR/NAME`` (a replica: ``DIR/NAME/rNN``) only when complete, 
 (written atomically) marks it complete only then, so a run killed at any moment loses no
 completed dataset or replica and leaves no half-written file in place; ``--resume`` skips the
 completed ones, replica by replica. DIR is written only if it is new, empty or a campaign of
-pwfc's (``pipelines.outputs``): the manifest lists every file the run wrote (a dataset's before it
+pwfc's (``pwfc_files.folders``): the manifest lists every file the run wrote (a dataset's before it
 is moved in), ``--overwrite`` removes those and no other, and a dataset folder that pwfc did not
 write is refused before the run starts. A task that fails is
 retried once (a lost worker, a crash) and then reported as failed, never dropped; a deterministic
@@ -36,7 +36,7 @@ from pipelines.campaign import CONTRAST_COLUMNS  # the campaign's tables are the
 
 from . import __version__
 from .config.campaign import Campaign
-from pipelines.outputs import CLI, MANIFEST, Recorder
+from pwfc_files.folders import CLI, MANIFEST, Recorder
 
 from .errors import UserError
 from .io import OutputFolder, atomic_write_json
@@ -230,7 +230,7 @@ def new_manifest(campaign: Campaign) -> dict:
 
 
 class CampaignFolder(OutputFolder):
-    """DIR of ``pwfc run`` (``pipelines.outputs``): continued with ``resume``; a dataset's
+    """DIR of ``pwfc run`` (``pwfc_files.folders``): continued with ``resume``; a dataset's
     folder that exists must be pwfc's (hold files the manifest lists)."""
 
     def __init__(self, out: Path, campaign: Campaign, *, resume: bool = False, overwrite: bool = False,

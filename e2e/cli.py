@@ -8,6 +8,8 @@ import argparse
 import logging
 import sys
 
+from pwfc_files.errors import InputError
+
 from .errors import UserError
 
 log = logging.getLogger("pwfc")
@@ -71,13 +73,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("pwfc: interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:
-        from pipelines.errors import PipelineInputError  # the pipelines' own input errors
-
-        if isinstance(exc, PipelineInputError):
-            print(f"pwfc: error: {exc}", file=sys.stderr)
-            return 2
-        raise
+    except InputError as exc:  # the pipelines' and the output folders' bad inputs
+        print(f"pwfc: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@ def progress_bar(total: int, desc: str, position: int = 0, leave: bool = True):
 
 
 def output_folder(args, command: str):
-    """The ``--out`` folder of a command (``pipelines.outputs``), checked before any work, so a
+    """The ``--out`` folder of a command (``pwfc_files.folders``), checked before any work, so a
     folder pwfc may not write into stops it at once and nothing is written."""
     folder = OutputFolder(args.out, command, overwrite=args.overwrite)
     folder.check()
@@ -112,7 +112,7 @@ def check_aot_name(name: str | None, cfg) -> str | None:
 
 
 def cmd_observe(args) -> int:
-    from pipelines.outputs import CLI
+    from pwfc_files.folders import CLI
 
     from .api import observe
     from .observation import total_ao_frames
@@ -131,7 +131,7 @@ def cmd_observe(args) -> int:
 
 
 def cmd_predict(args) -> int:
-    from pipelines.outputs import CLI
+    from pwfc_files.folders import CLI
 
     from .api import predict
 

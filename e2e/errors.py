@@ -1,5 +1,5 @@
 """User-facing errors: the command line prints their one-sentence message and exits with status 2."""
-from pipelines.outputs import OutputFolderError
+from pwfc_files.folders import OutputFolderError
 
 
 class UserError(Exception):
@@ -12,4 +12,4 @@ class LoopDivergedError(UserError):
 
 class FolderError(UserError, OutputFolderError):
     """An output folder pwfc may not write into, or a file in it that pwfc did not write
-    (``pipelines.outputs``)."""
+    (``pwfc_files.folders``)."""

@@ -1,6 +1,6 @@
 """Atomic file writing: write to a temporary name in the same folder, then rename, so an
 interrupted run never leaves a half-written file; every file is listed by the output folder
-being written first (``pipelines.outputs``: pwfc never overwrites a file it did not write)."""
+being written first (``pwfc_files.folders``: pwfc never overwrites a file it did not write)."""
 from __future__ import annotations
 
 import os
@@ -9,18 +9,18 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines import outputs
-from pipelines.io import atomic_path
-from pipelines.io import write_json as atomic_write_json  # one JSON writer for both packages
-from pipelines.outputs import claim
+from pwfc_files import folders
+from pwfc_files.atomic import atomic_path
+from pwfc_files.atomic import write_json as atomic_write_json  # one JSON writer for both packages
+from pwfc_files.folders import claim
 
 from .errors import FolderError
 
 __all__ = ["atomic_path", "atomic_write_json", "atomic_write_npz", "atomic_write_hdul", "StreamingCube", "OutputFolder"]
 
 
-class OutputFolder(outputs.OutputFolder):
-    """The output folder of a command (``pipelines.outputs``), its errors UserErrors."""
+class OutputFolder(folders.OutputFolder):
+    """The output folder of a command (``pwfc_files.folders``), its errors UserErrors."""
 
     Error = FolderError
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from astropy.io import fits
 
-from pipelines.io import write_rows
+from pwfc_files.atomic import write_rows
 
 from . import __version__, lyot, sky
 from .config import Config

@@ -13,7 +13,7 @@ import numpy as np
 from typing import TYPE_CHECKING
 
 from .errors import PipelineInputError
-from .outputs import CLI, OutputFolder
+from pwfc_files.folders import CLI, OutputFolder
 
 if TYPE_CHECKING:  # annotations only
     from . import contrast, process

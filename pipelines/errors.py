@@ -5,6 +5,8 @@
 """
 from __future__ import annotations
 
+from pwfc_files.errors import InputError
 
-class PipelineInputError(ValueError):
+
+class PipelineInputError(InputError):
     """A bad input file, array or option of the pipelines (one clear sentence naming it)."""

@@ -11,7 +11,7 @@ The dataset is laid out as in ``docs/FORMATS.md`` (``integrator/`` and ``predict
 * ``final_frame_integrator.fits``, ``final_frame_predictor.fits``;
 * ``figures/*.png|pdf``: contrast curves, gain, noise curves, images, RMS histograms and time
   series, PSDs, seeing against CL_filt, Strehl histograms (those whose inputs exist);
-* ``manifest.json``: the files written (``pipelines.outputs``).
+* ``manifest.json``: the files written (``pwfc_files.folders``).
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ import numpy as np
 
 from . import adi, contrast, figures, io, process, telemetry, uncertainty
 from .errors import PipelineInputError
-from .outputs import API, OutputFolder
+from pwfc_files.folders import API, OutputFolder
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +57,7 @@ def build_report(directory: str | Path, out: str | Path | None = None, *, overwr
     """Rebuild every table and figure of the dataset in ``directory``; return the headlines.
 
     ``out`` (default ``directory/report``) must be new, empty, or an earlier report with
-    ``overwrite`` (whose listed files are removed first, no other file: ``pipelines.outputs``);
+    ``overwrite`` (whose listed files are removed first, no other file: ``pwfc_files.folders``);
     ``overrides`` are :class:`~pipelines.process.ContrastSettings` fields (e.g. ``nbranch``).
     """
     root, psf, summary, settings = _read_dataset(directory, overrides)

@@ -258,7 +258,7 @@ def measure_sky(telemetry, out=None, frame_rate_hz: float | None = None, actuato
     with ``out`` (a folder: new, empty, or with ``overwrite`` its own) also ``sky.json``,
     ``atmosphere.toml`` (where a layer is found) and the figure ``sky.png``/``.pdf``."""
     from .io import write_json
-    from .outputs import API, OutputFolder
+    from pwfc_files.folders import API, OutputFolder
     from .pol_input import read_pol
 
     if not (np.isfinite(outer_scale_m) and 0 < outer_scale_m <= 1e4):

@@ -1,4 +1,4 @@
-"""pwfc never deletes or overwrites what it did not write (pipelines/outputs.py): a folder that is
+"""pwfc never deletes or overwrites what it did not write (pwfc_files/folders.py): a folder that is
 not a pwfc output of the same command is refused before anything is written, a pwfc folder is
 written again only with --resume (run) or --overwrite, which removes the files its manifest lists
 and no other, and a re-run leaves no file of the older output beside the new ones."""
@@ -16,7 +16,7 @@ from e2e.config import ConfigError
 from e2e.config.campaign import load_campaign
 from e2e.errors import FolderError, UserError
 from pipelines import synthetic
-from pipelines.outputs import MANIFEST, campaign_names
+from pwfc_files.folders import MANIFEST, campaign_names
 
 #: the tiniest dataset of the tests (test_campaign's, with 0.02 s of AO per NIRC2 frame)
 SYSTEM = tiny_dict(

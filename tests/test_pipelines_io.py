@@ -70,25 +70,46 @@ def test_raw_noise_curve_of_white_noise_is_sigma_sqrt_sum_w2():
     np.testing.assert_allclose(np.diff(sep), 4.0)
 
 
-def test_pipelines_never_import_the_simulator():
-    """Every module of ``pipelines``, imported in a fresh process, brings in no ``e2e`` module; and
-    none names ``e2e`` in an import anywhere in its source (a function's own import included)."""
+def _imported_names(path):
+    """Every absolute module name an import of ``path`` names, a function's own imports included."""
     import ast
 
-    code = ("import importlib, pkgutil, sys, pipelines;"
-            "[importlib.import_module('pipelines.' + m.name) for m in pkgutil.iter_modules(pipelines.__path__)];"
-            "bad = [m for m in sys.modules if m == 'e2e' or m.startswith('e2e.')];"
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0:
+            yield node.module or ""
+
+
+#: the layers point one way: pwfc_files (output folders, atomic writers) depends on neither package,
+#: the pipelines (analysis of real data) never on the simulator
+LAYERS = [("pipelines", ("e2e",), 19), ("pwfc_files", ("e2e", "pipelines"), 3)]
+
+
+@pytest.mark.parametrize("package, forbidden, at_least", LAYERS)
+def test_a_layer_never_imports_the_layers_above_it(package, forbidden, at_least):
+    """Every module of ``package``, imported in a fresh process, brings in no module of
+    ``forbidden``; and none names one in an import anywhere in its source."""
+    code = (f"import importlib, pkgutil, sys, {package};"
+            f"[importlib.import_module('{package}.' + m.name) for m in pkgutil.iter_modules({package}.__path__)];"
+            f"bad = [m for m in sys.modules if m.split('.')[0] in {forbidden!r}];"
             "assert not bad, bad")
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
-    sources = sorted((REPO / "pipelines").glob("*.py"))
-    assert len(sources) >= 20
+    sources = sorted((REPO / package).glob("*.py"))
+    assert len(sources) >= at_least
     for path in sources:
-        for node in ast.walk(ast.parse(path.read_text())):
-            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
-                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
-            assert not any(n == "e2e" or n.startswith("e2e.") for n in names), (path.name, names)
+        names = list(_imported_names(path))
+        assert not any(n.split(".")[0] in forbidden for n in names), (path.name, names)
+
+
+@pytest.mark.parametrize("module", ["io.py", "nirc2_raw.py", "errors.py", "dataset_files.py", "telemetry.py"])
+def test_the_simulators_files_are_written_without_the_pipelines(module):
+    """The simulator's file writing (atomic writers, output folders, NIRC2 raw files) comes from
+    ``pwfc_files``, not from the analysis package."""
+    names = list(_imported_names(REPO / "e2e" / module))
+    assert not any(n.split(".")[0] == "pipelines" for n in names), names
 
 
 def test_one_json_writer_writes_valid_json_with_nan_and_numpy(tmp_path):

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipelines.outputs import campaign_names
+from pwfc_files.folders import campaign_names
 
 from . import Config, config_from_dict, require_observable
 from .base import ConfigError, apply_overrides, read_toml

@@ -4,7 +4,7 @@ Every command that writes a folder (``pwfc run``, ``simulate``, ``observe``, ``c
 ``report`` and their Python functions) writes it through an :class:`OutputFolder`, whose
 ``manifest.json`` names the command and lists, relative to the folder, every file the command
 wrote there. A file is listed before it appears under its name (the atomic writers of
-``pipelines.io`` and ``e2e.io`` call :func:`claim`), so even a killed run lists its files. The
+:mod:`pwfc_files.atomic` and ``e2e.io`` call :func:`claim`), so even a killed run lists its files. The
 rules:
 
 * an existing folder is written into only if it is empty or holds the manifest of the same
@@ -28,7 +28,7 @@ import uuid
 from pathlib import Path, PurePosixPath
 from typing import Iterable, Iterator
 
-from .errors import PipelineInputError
+from .errors import InputError
 
 MANIFEST = "manifest.json"
 
@@ -73,7 +73,7 @@ def manifest_problem(data: dict) -> DamagedManifest | None:
     return None
 
 
-class OutputFolderError(PipelineInputError):
+class OutputFolderError(InputError):
     """An output folder pwfc may not write into, or a file in it that pwfc did not write."""
 
 
@@ -301,13 +301,13 @@ class OutputFolder(Recorder):
         for recorder in _ACTIVE.get():
             if recorder is not self:
                 recorder.claim(path)
-        from .io import _json_clean  # NaN as null, numpy numbers as numbers: as every JSON file of pwfc
+        from .atomic import json_clean  # NaN as null, numpy numbers as numbers: as every JSON file of pwfc
 
         data = {**self.data, "pwfc_version": self.data.get("pwfc_version") or _version(), "command": self.command,
                 "files": sorted(self.files | {MANIFEST})}
         tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
         try:
-            tmp.write_text(json.dumps(_json_clean(data), indent=2) + "\n")
+            tmp.write_text(json.dumps(json_clean(data), indent=2) + "\n")
             os.replace(tmp, path)
         finally:
             if tmp.exists():
