@@ -154,7 +154,7 @@ class CampaignBars:
 
         self.overall = progress_bar(len(tasks), "campaign", position=0)
         self.overall.unit = "run"
-        self.bars = {name: progress_bar(total_ao_frames(cfg) + cfg.predictor.training_frames,
+        self.bars = {name: progress_bar(total_ao_frames(cfg),
                                         name, position=i + 1, leave=False)
                      for i, (name, cfg) in enumerate(tasks)}
 

@@ -20,21 +20,35 @@ from .system import AOSystem
 from .telemetry import Telemetry
 
 
+@dataclass(frozen=True)
+class FrameRecord:
+    """What a written NIRC2 frame records of the sky (its row of the cube's ``FRAMES`` table)."""
+
+    parang_deg: float  # parallactic angle at mid-exposure, continuous over the sequence
+    utc: str  # UT of the exposure's start (ISO 8601, ms)
+    elevation_deg: float  # at mid-exposure
+    azimuth_deg: float  # at mid-exposure
+    start_s: float  # sky time of the exposure's start (s from the sequence's start)
+
+
 @dataclass
 class Half:
-    """The frames of one controller while they are written: the cube, the telemetry, and per
-    frame its angle (deg, mid-exposure) and ``rows`` (angle, UT of the start, elevation,
-    azimuth, sky time of the start in s)."""
+    """The frames of one controller while they are written: the cube, the telemetry and the
+    record of each frame written."""
 
     name: str
     n_frames: int
     cube: StreamingCube
     telemetry: Telemetry
-    angles: list = field(default_factory=list)
-    rows: list = field(default_factory=list)
+    records: list[FrameRecord] = field(default_factory=list)
     noncoro: list = field(default_factory=list)
     exposure: object = None  # e2e.science.exposure.ExposureFrames, frames held until composed
     correlation: object = None  # e2e.science.exposure.SpeckleCorrelation, from the half's probe
+
+    @property
+    def angles(self) -> list[float]:
+        """The parallactic angle of each frame written (deg, mid-exposure)."""
+        return [r.parang_deg for r in self.records]
 
 
 def cube_header(cfg: Config, camera: ScienceCamera, controller: str) -> dict:
@@ -66,13 +80,14 @@ def finish_half(out: Path, half: Half) -> None:
     """Close the cube (with its ``FRAMES`` table) and write the angles, the telemetry and the
     non-coronagraphic frames of ``half``."""
     pa = np.array(half.angles)
+    rec = half.records
     cols = [fits.Column(name="PARANG", format="D", unit="deg", array=pa),
-            fits.Column(name="DATE-OBS", format="23A", array=np.array([r[1] for r in half.rows])),
-            fits.Column(name="EL", format="D", unit="deg", array=np.array([r[2] for r in half.rows])),
-            fits.Column(name="AZ", format="D", unit="deg", array=np.array([r[3] for r in half.rows])),
-            fits.Column(name="T_START", format="D", unit="s", array=np.array([r[4] for r in half.rows]))]
+            fits.Column(name="DATE-OBS", format="23A", array=np.array([r.utc for r in rec])),
+            fits.Column(name="EL", format="D", unit="deg", array=np.array([r.elevation_deg for r in rec])),
+            fits.Column(name="AZ", format="D", unit="deg", array=np.array([r.azimuth_deg for r in rec])),
+            fits.Column(name="T_START", format="D", unit="s", array=np.array([r.start_s for r in rec]))]
     half.cube.close([fits.BinTableHDU.from_columns(cols, name="FRAMES")])
-    _set_primary_keywords(half.cube.path, pa, half.rows)
+    _set_primary_keywords(half.cube.path, rec)
     atomic_write_hdul(out / half.name / "angles.fits", fits.HDUList([fits.PrimaryHDU(pa.astype(np.float64))]))
     half.telemetry.write(out / half.name / "telemetry.fits")
     if half.noncoro:
@@ -80,17 +95,18 @@ def finish_half(out: Path, half: Half) -> None:
                           fits.HDUList([fits.PrimaryHDU(np.array(half.noncoro, dtype=np.float32))]))
 
 
-def _set_primary_keywords(path: Path, angles: np.ndarray, rows: list) -> None:
+def _set_primary_keywords(path: Path, records: list[FrameRecord]) -> None:
     """PARANG, EL, AZ of the first frame and the rotator keywords in the cube's primary header.
     Pupil tracking: ROTPOSN and INSTANGL are written so that pyKLIP's vertical angle
     PARANG + ROTPOSN - INSTANGL - 0.262 deg equals PARANG, the angles of angles.fits."""
     with fits.open(path, mode="update") as hdul:
         h = hdul[0].header
-        if len(angles):
-            h["PARANG"] = (float(angles[0]), "parallactic angle of the first frame (deg)")
-            h["EL"] = (rows[0][2], "elevation of the first frame (deg)")
-            h["AZ"] = (rows[0][3], "azimuth of the first frame (deg)")
-            h["UTC"] = (rows[0][1], "start of the first frame")
+        if records:
+            first = records[0]
+            h["PARANG"] = (float(first.parang_deg), "parallactic angle of the first frame (deg)")
+            h["EL"] = (first.elevation_deg, "elevation of the first frame (deg)")
+            h["AZ"] = (first.azimuth_deg, "azimuth of the first frame (deg)")
+            h["UTC"] = (first.utc, "start of the first frame")
         h["ROTPOSN"] = (ROTPOSN_DEG, "rotator position (deg), pupil tracking")
         h["INSTANGL"] = (0.0, "instrument angle (deg)")
         h["ROTMODE"] = ("vertical angle", "pupil tracking")

@@ -179,11 +179,12 @@ def _science_frames(obs, n_frames):
         def write(self, frame):
             frames.append(np.array(frame, dtype=float))
 
-    half = obs.start_half(Half("integrator", n_frames, Cube(),
-                               Telemetry(n_frames * obs.n_ao, obs.system.dm.num_actuators, False, 1, {})))
+    n_ao = obs.frames.schedule.ao_frames
+    half = obs.frames.start_half(obs.state, Half("integrator", n_frames, Cube(),
+                                                 Telemetry(n_frames * n_ao, obs.system.dm.num_actuators, False, 1, {})))
     for _ in range(n_frames):
-        obs.science_frame(half)
-    for frame in obs.held_frames(half):
+        obs.frames.science_frame(obs.state, half)
+    for frame in obs.frames.held_frames(obs.state, half):
         half.cube.write(frame)
     return np.array(frames), half.angles
 
@@ -199,7 +200,7 @@ def test_a_fork_holds_every_random_state_of_the_sky(tmp_path):
     obs.train()
     fork = obs.fork()
     (first, second), (pa, _) = _science_frames(obs, 2)
-    obs.restore(fork)
+    obs.state = fork
     (again,), (pa_again,) = _science_frames(obs, 1)
     np.testing.assert_array_equal(again, first)
     assert pa_again == pa
@@ -213,11 +214,11 @@ def test_a_fork_holds_every_random_state_of_the_exposure_frames(tmp_path):
     from e2e.observation import Observation
 
     obs = Observation(tiny_observation(observation={"protocol": "paired"}), tmp_path)
-    assert obs.exposure
+    assert obs.frames.exposure
     obs.train()
     fork = obs.fork()
     frames, angles = _science_frames(obs, 2)
-    obs.restore(fork)
+    obs.state = fork
     again, angles_again = _science_frames(obs, 2)
     np.testing.assert_array_equal(again, frames)
     assert angles_again == angles
@@ -252,12 +253,12 @@ def _integrator_frames(tmp_path, n_frames, evolution="slow", **science):
                                     "snapshot_every": 10, **science},
                            atmosphere={"wind_speed_scale": 1.0, "evolution": evolution})
     obs = Observation(cfg, tmp_path)
-    obs.run_ao(obs.settle_frames, None)
+    obs.frames.run_ao(obs.state, obs.settle_frames)
     return _science_frames(obs, n_frames)[0], obs
 
 
 def _annulus_stats(frames, obs, lo_lod=2.0, hi_lod=6.0):
-    r, _ = radius_lod(obs.camera)
+    r, _ = radius_lod(obs.state.camera)
     ring = (r >= lo_lod) & (r <= hi_lod)
     return frames.var(axis=0, ddof=1)[ring].mean(), frames.mean(axis=0)[ring].mean()
 
@@ -314,7 +315,7 @@ def test_exposure_frames_have_the_statistics_of_the_exact_mode(tmp_path):
     var_exact, halo_exact = _annulus_stats(exact, obs)
     var_expo, halo_expo = _annulus_stats(expo, obs)
     var_seg, _ = _annulus_stats(seg, obs)
-    assert obs_e.speckle["integrator"]["realisations_frame_3lod"] < obs_e.speckle["integrator"]["realisations_exposure_3lod"]
+    assert obs_e.frames.speckle["integrator"]["realisations_frame_3lod"] < obs_e.frames.speckle["integrator"]["realisations_exposure_3lod"]
     assert halo_expo / halo_exact == pytest.approx(1.0, abs=0.10)
     assert var_expo / var_exact == pytest.approx(1.0, abs=0.15)
     assert abs(var_seg / var_exact - 1.0) > 0.2
@@ -329,7 +330,21 @@ def test_an_observation_passes_the_ncpa_reference_to_its_loop_in_a_new_system(tm
 
     obs = Observation(tiny_observation(science={"ncpa_calibrated": calibrated}), tmp_path)
     system, flat = obs.system, obs.system.calibration.s_ref
-    assert obs.loop.system is system
-    expected = system.wfs.measure(reference_opd(obs.cfg, system, obs.camera).reshape(system.n, system.n))
+    assert obs.state.loop.system is system
+    expected = system.wfs.measure(reference_opd(obs.cfg, system, obs.state.camera).reshape(system.n, system.n))
     assert np.array_equal(system.s_ref, expected)
     assert (np.abs(system.s_ref - flat).max() > 1e-3) == calibrated
+
+
+@pytest.mark.parametrize("protocol, statistics", [("paired", "exposure"), ("sequential", "exposure"),
+                                                  ("sequential", "segments")])
+def test_the_progress_total_is_every_ao_frame_the_dataset_runs(tmp_path, protocol, statistics):
+    """One total for ``pwfc observe`` and ``pwfc run`` (``total_ao_frames``): the AO frames a
+    dataset runs, counted by its progress calls (training, probes, drop frames once per half in
+    the paired protocol and once in the sequential one, burn-ins)."""
+    from e2e.observation import total_ao_frames
+
+    cfg = tiny_observation(observation={"protocol": protocol}, science={"frame_statistics": statistics})
+    calls = []
+    observe(cfg, tmp_path, progress=calls.append)
+    assert sum(calls) == total_ao_frames(cfg)

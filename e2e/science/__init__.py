@@ -29,10 +29,10 @@ from .detector import Detector, FrameAccumulator, Photometry
 from .propagation import FocalPlane, ScienceOptics, band_wavelengths, detector_angles_rad
 from .pupil import SciencePupil
 from .reference import HcipyReference
-from .schedule import segment_schedule, snapshot_times_s
+from .schedule import FrameSchedule, segment_schedule, snapshot_times_s
 
 __all__ = [
-    "Companion", "Detector", "FocalPlane", "FrameAccumulator", "HcipyReference", "Photometry", "Pointing",
+    "Companion", "Detector", "FocalPlane", "FrameSchedule", "FrameAccumulator", "HcipyReference", "Photometry", "Pointing",
     "PowerLawScreen", "QuasiStaticAberrations", "ScienceCamera", "ScienceOptics", "SciencePupil",
     "StaticAberrations", "VortexFilter", "band_wavelengths", "detector_angles_rad", "segment_schedule",
     "snapshot_times_s",
