@@ -26,16 +26,15 @@ segments in ``TELEMETRY_FRAMES``."""
 
 
 class PolRecorder:
-    """A listener of ``loop`` that keeps its latest ``capacity`` unbiased POL vectors (V,
-    ``ClosedLoop.pol_full_v``: the turbulence as the WFS sees it, not the filtered POL that a
+    """A listener of a loop that keeps its latest ``capacity`` unbiased POL vectors (V, the
+    frame's ``pol_full_v``: the turbulence as the WFS sees it, not the filtered POL that a
     predictor may train on, which lacks the modes at HO gain 0)."""
 
-    def __init__(self, loop, capacity: int = TELEMETRY_FRAMES):
-        self.loop = loop
-        self.buffer = RingBuffer(capacity, len(loop.pol_full_v))
+    def __init__(self, actuators: int, capacity: int = TELEMETRY_FRAMES):
+        self.buffer = RingBuffer(capacity, actuators)
 
-    def observe(self, residual_v: np.ndarray, pol_v: np.ndarray) -> None:
-        self.buffer.append(self.loop.pol_full_v)
+    def observe(self, frame) -> None:
+        self.buffer.append(frame.pol_full_v)
 
 
 NOT_MEASURED = {"frozen_share_measured": None, "frozen_flow_layers": []}

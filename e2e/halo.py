@@ -52,10 +52,10 @@ def halo_study(cfg, eval_s: float, every: int = 10, with_predictor: bool = True,
     halves = {"integrator": []}
     if with_predictor:
         trainee = make_controller(cfg.predictor, system.dm.actuator_ij, rate, skip_frames=settle)
-        loop.listeners.append(trainee)
-        while not trainee.predictor_on:  # the integrator's half: its last eval_s before the swap
+        loop.listen(trainee)
+        cm = system.calibration.command_matrix(cfg.predictor)
+        while not loop.swap_when_trained(trainee, cm):  # the integrator's half: its last eval_s before the swap
             _step_keep(loop, halves["integrator"], every, keep, settle)
-        loop.set_controller(trainee, system.calibration.command_matrix(cfg.predictor))
         halves["predictor"] = []
     for _ in range(settle):
         loop.step()

@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from .atmosphere import Atmosphere, seeing_arcsec
-from .control import Controller
+from .control import Controller, Listener, LoopFrame
 from .control.pol import CommandHistory, pol_commands
 from .dm import SparseInfluence
 from .errors import LoopDivergedError
@@ -83,7 +83,7 @@ class ClosedLoop:
         self._ref_cm = None if self._ref_is_pol else ref
         self._slope_basis = row_space_basis(system.calibration.reconstructor)
         self.set_command_matrix(system.cm)
-        self.listeners: list = []  # predictors in training: they see every frame's r and POL
+        self.listeners: list = []  # predictors in training, recorders: each frame is handed to them (listen)
         self._wfs_opd = np.zeros((system.n, system.n), dtype=np.float32)
         self._s_ref = system.s_ref.astype(np.float32)
         self.residual_opd_m = np.zeros(system.n * system.n)
@@ -103,12 +103,33 @@ class ClosedLoop:
         self.reconstruction = StackedReconstruction(self._slope_basis, matrices)
 
     def set_controller(self, controller: Controller, cm: np.ndarray | None = None) -> None:
-        """Swap the controller in the middle of a run, as done on sky (and its CM if given)."""
+        """Swap the controller in the middle of a run, as done on sky (and its CM if given); a
+        listener that becomes the controller goes on learning, from each frame once."""
         self.controller = controller
         if cm is not None:
             self.set_command_matrix(cm)
-        if controller in self.listeners:
-            self.listeners.remove(controller)
+
+    def swap_when_trained(self, predictor, cm: np.ndarray) -> bool:
+        """Train, then swap (the paper's protocol on sky): once ``predictor``, a listener, is
+        trained it drives the DM with its own CM ``cm``. True when it does (now or already)."""
+        if self.controller is predictor:
+            return True
+        if not predictor.predictor_on:
+            return False
+        self.set_controller(predictor, cm)
+        return True
+
+    def listen(self, listener: Listener) -> None:
+        """``listener`` is handed every frame from now on (once, even if it is the controller)."""
+        if not any(other is listener for other in self.listeners):
+            self.listeners.append(listener)
+
+    def _learners(self) -> list:
+        """The listeners, then the controller if it learns and is not one of them."""
+        learners = list(self.listeners)
+        if hasattr(self.controller, "observe") and not any(other is self.controller for other in learners):
+            learners.append(self.controller)
+        return learners
 
     # -- physics of one frame -----------------------------------------------------------------
     def turbulence_opd(self, t_s: float) -> np.ndarray:
@@ -159,9 +180,10 @@ class ClosedLoop:
         # the POL at unit gain on every calibrated mode (CM_full): the turbulence as the WFS sees
         # it, whatever the controller's modal gains (the frozen share is measured on it)
         self.pol_full_v = pol_commands(r_full, self.history, self.pol_lag_frames)
-        for listener in self.listeners:
-            listener.observe(r, pol)
-        command = self.controller.step(r, pol, self.history.ago(1))
+        frame = LoopFrame(t, r, pol, self.pol_full_v, self.history.ago(1))
+        for learner in self._learners():
+            learner.observe(frame)
+        command = self.controller.step(frame)
         command, saturated = self.system.dm.clip(np.asarray(command, dtype=np.float32))
         self.history.append(command)
         self.residual_opd_m[:] = 0.0

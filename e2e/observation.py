@@ -143,10 +143,9 @@ class Observation:
         segments are not, their jumps would corrupt the regressors), standing for the telemetry
         the RTC collects during the integrator frames."""
         loop, predictor = self.state.loop, self.state.predictor
-        if predictor not in loop.listeners:
-            loop.listeners.append(predictor)
-        recorder = PolRecorder(loop)  # the frozen share, measured back
-        loop.listeners.append(recorder)
+        loop.listen(predictor)
+        recorder = PolRecorder(self.system.dm.num_actuators)  # the frozen share, measured back
+        loop.listen(recorder)
         n_ao = self.frames.schedule.ao_frames
         while not predictor.predictor_on:
             self.frames.run_ao(self.state, n_ao)
@@ -157,7 +156,8 @@ class Observation:
 
     def _swap(self) -> None:
         loop, predictor = self.state.loop, self.state.predictor
-        loop.set_controller(predictor, self.predictor_cm)
+        if not loop.swap_when_trained(predictor, self.predictor_cm):
+            raise RuntimeError("the predictor is swapped in before it is trained")  # train() runs until it is
         self.predictor_radius = predictor_loop_radius(predictor, loop, self.predictor_cm)
         if self.predictor_radius is not None and self.predictor_radius >= 1.0:
             log.warning("the loop with the fitted predictor is unstable (spectral radius %.4f)",

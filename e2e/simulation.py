@@ -137,22 +137,19 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
     swap = None
     if with_predictor:
         trainee = make_controller(cfg.predictor, ij, rate, n_frames, skip_frames=settle)
-        loop.listeners.append(trainee)
+        loop.listen(trainee)
         swap = (trainee, system.calibration.command_matrix(cfg.predictor))
     telemetry = Telemetry(n_frames, system.dm.num_actuators, cfg.loop.save_vectors, cfg.loop.vector_decimation,
                           telemetry_header(cfg, system, controller_name, loop.pol_lag_frames),
                           actuator_ij=system.dm.actuator_ij, slopes_width=len(system.s_ref) if keep_slopes else 0)
     predictor_object = swap[0] if swap else controller
 
-    def maybe_swap(lp: ClosedLoop) -> None:
-        if swap and lp.controller is not swap[0] and swap[0].predictor_on:
-            lp.set_controller(*swap)
-
-    recorder = PolRecorder(loop)  # the frozen share, measured back (e2e.frozen_share)
-    loop.listeners.append(recorder)
+    recorder = PolRecorder(system.dm.num_actuators)  # the frozen share, measured back (e2e.frozen_share)
+    loop.listen(recorder)
     t1 = time.perf_counter()
     with single_threaded_blas():
-        loop.run(n_frames, telemetry, on_frame=maybe_swap if swap else None, progress=progress)
+        loop.run(n_frames, telemetry, on_frame=(lambda lp: lp.swap_when_trained(*swap)) if swap else None,
+                 progress=progress)
     t2 = time.perf_counter()
     on = telemetry.scalars["predictor_on"].astype(bool)
     summary = {

@@ -192,9 +192,10 @@ def predictor_loop_radius(controller, loop, cm: np.ndarray) -> float | None:
     the loop with this filter is stable. None where the model does not apply (RLMMSE, whose
     filter keeps changing; training on closed-loop residuals)."""
     cfg = controller.cfg
-    if cfg.kind != "eof" or cfg.train_on != "pol" or getattr(controller.predictor, "filters", None) is None:
+    model = controller.strategy.model
+    if cfg.kind != "eof" or cfg.train_on != "pol" or getattr(model, "filters", None) is None:
         return None
     system = loop.system
-    op = predictive_loop_operator(controller.predictor.predict, cfg.order, cfg.lag, cfg.law, cfg.mixing, cfg.gain,
+    op = predictive_loop_operator(model.predict, cfg.order, cfg.lag, cfg.law, cfg.mixing, cfg.gain,
                                   cfg.leak, cm, loop.pol_cm, system.zonal_im, loop.delay_frames)
     return operator_spectral_radius(op)

@@ -4,7 +4,7 @@ import pytest
 
 from conftest import tiny_dict
 from e2e.config import ConfigError, config_from_dict
-from e2e.control import LeakyIntegrator
+from e2e.control import LeakyIntegrator, LoopFrame
 from e2e.control.eof import EOFPredictor
 from e2e.control.predictive import PredictiveController
 from e2e.control.regressors import targets
@@ -121,14 +121,14 @@ def test_control_laws_follow_eqs_8_and_11():
         np.testing.assert_allclose(predictive_command(law, v_pred, prev, r, 0.3, 0.99, 0.4), expected)
         cfg = ControllerConfig(kind="eof", law=law, mixing=0.4, gain=0.3, leak=0.99, order=2, training_frames=10)
         ctrl = PredictiveController(cfg, ij, 1000.0)
-        ctrl.enabled, ctrl.predictor = True, FixedPredictor(v_pred)
-        ctrl.buffer.append(np.zeros(3))
-        np.testing.assert_allclose(ctrl.step(r, pol, prev), expected)
+        ctrl.strategy.trained, ctrl.strategy.model = True, FixedPredictor(v_pred)
+        ctrl.strategy.buffer.append(np.zeros(3))
+        np.testing.assert_allclose(ctrl.step(LoopFrame(0.0, r, pol, pol, prev)), expected)
     # trained on closed-loop residuals: the predicted residual is cancelled from the register
     cfg = ControllerConfig(kind="eof", law="open", train_on="closed_loop", order=2, training_frames=10)
     ctrl = PredictiveController(cfg, ij, 1000.0)
-    ctrl.enabled, ctrl.predictor = True, FixedPredictor(np.array([0.1, 0.1, 0.1]))
-    np.testing.assert_allclose(ctrl.step(r, pol, prev), prev - 0.1)
+    ctrl.strategy.trained, ctrl.strategy.model = True, FixedPredictor(np.array([0.1, 0.1, 0.1]))
+    np.testing.assert_allclose(ctrl.step(LoopFrame(0.0, r, pol, pol, prev)), prev - 0.1)
 
 
 def test_untrained_predictor_runs_its_integrator():
@@ -137,7 +137,8 @@ def test_untrained_predictor_runs_its_integrator():
     cfg = ControllerConfig(kind="eof", gain=0.3, leak=0.99, order=2, training_frames=100)
     ctrl = PredictiveController(cfg, np.array([[0, 0], [0, 1]]), 1000.0)
     r, prev = np.array([0.1, 0.2]), np.array([1.0, -1.0])
-    np.testing.assert_allclose(ctrl.step(r, np.zeros(2), prev), LeakyIntegrator(0.3, 0.99).step(r, None, prev))
+    frame = LoopFrame(0.0, r, np.zeros(2), np.zeros(2), prev)
+    np.testing.assert_allclose(ctrl.step(frame), LeakyIntegrator(0.3, 0.99).step(frame))
     assert not ctrl.predictor_on
 
 
@@ -213,7 +214,8 @@ def test_an_eof_fit_that_cannot_be_made_is_a_user_error():
     rng = np.random.default_rng(0)
     with pytest.raises(UserError, match="cannot be fitted on its .* training frames with alpha = 0"):
         for _ in range(60):
-            ctrl.observe(np.zeros(3), np.array([rng.standard_normal(), rng.standard_normal(), 0.0]))
+            pol = np.array([rng.standard_normal(), rng.standard_normal(), 0.0])
+            ctrl.observe(LoopFrame(0.0, np.zeros(3), pol, pol, np.zeros(3)))
 
 
 def test_simulate_reports_the_stability_of_the_loop_with_the_fitted_predictor():
@@ -225,3 +227,30 @@ def test_simulate_reports_the_stability_of_the_loop_with_the_fitted_predictor():
     # stable; at least (1 - m) k = 0.495, the decay of the commands in the directions the POL of
     # the 30 controlled modes does not see (measured 0.495: the controlled ones decay faster)
     assert (1 - 0.5) * 0.99 - 1e-6 <= radius < 1.0
+
+
+def test_a_predictor_learns_from_each_frame_once_before_and_after_the_swap():
+    """One protocol: the loop hands each frame once to its listeners and to a controller that
+    learns, so a predictor that listens, is swapped in and goes on listening (retraining) has
+    seen every frame once; a recorder beside it too."""
+    from e2e.control.predictive import make_controller
+    from e2e.frozen_share import PolRecorder
+
+    cfg = config_from_dict(tiny_dict(predictor={"kind": "eof", "order": 2, "training_frames": 200, "num_modes": 30,
+                                                "retrain_every_s": 0.05}))
+    system = build_system(cfg)
+    loop = make_loop(cfg, system, pol_controller=cfg.predictor)
+    trainee = make_controller(cfg.predictor, system.dm.actuator_ij, cfg.wfs.frame_rate_hz, skip_frames=5)
+    recorder = PolRecorder(system.dm.num_actuators, capacity=1000)
+    loop.listen(trainee)
+    loop.listen(recorder)
+    loop.listen(trainee)  # listed once however often it is asked
+    cm = system.calibration.command_matrix(cfg.predictor)
+    while not loop.swap_when_trained(trainee, cm):
+        loop.step()
+    swapped_at = loop.k
+    loop.run(120)
+    assert loop.controller is trainee and swapped_at < loop.k
+    assert trainee.strategy.frames_seen == loop.k - 5
+    assert recorder.buffer.count == loop.k
+    assert len(trainee.fit_seconds) == 1 + 120 // 50  # trained, then retrained every 50 frames

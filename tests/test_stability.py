@@ -228,15 +228,15 @@ def _predictive_loop(cfg, system, filters):
 
     pred = cfg.predictor
     ctrl = PredictiveController(pred, system.dm.actuator_ij, cfg.wfs.frame_rate_hz)
-    ctrl.predictor.filters = filters
-    ctrl.enabled = True
+    ctrl.strategy.model.filters = filters
+    ctrl.strategy.trained = True
     for _ in range(pred.order):
-        ctrl.buffer.append(np.zeros(system.dm.num_actuators))
+        ctrl.strategy.buffer.append(np.zeros(system.dm.num_actuators))
     loop = make_loop(cfg, system, controller=ctrl, pol_controller=pred)
     cm = system.calibration.command_matrix(pred)
     loop.set_command_matrix(cm)
     loop.atmosphere = NoTurbulence(system.n)
-    op = predictive_loop_operator(ctrl.predictor.predict, pred.order, pred.lag, pred.law, pred.mixing, pred.gain,
+    op = predictive_loop_operator(ctrl.strategy.model.predict, pred.order, pred.lag, pred.law, pred.mixing, pred.gain,
                                   pred.leak, cm, loop.pol_cm, zonal_interaction_matrix(system.wfs, system.dm),
                                   cfg.loop.delay_frames)
     return loop, op

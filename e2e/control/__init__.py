@@ -11,11 +11,24 @@ for the residual; the physics is the same.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from .law import integrator_command
+
+
+@dataclass(frozen=True)
+class LoopFrame:
+    """What the loop measured at one frame, handed once to every listener and to the controller
+    (valid while the frame is processed: the arrays are the loop's own)."""
+
+    time_s: float  # the frame's mid-integration time (s)
+    residual_v: np.ndarray  # r(t) = CM [S(t) - S_ref] through the controller's CM (V)
+    pol_v: np.ndarray  # w(t) = V(t - lag) - r_pol(t), the POL a predictor trains on (V)
+    pol_full_v: np.ndarray  # the POL through CM_full, every calibrated mode at unit gain (V)
+    previous_v: np.ndarray  # V(t-1), the previous DM command (V)
 
 
 class Controller(Protocol):
@@ -26,9 +39,17 @@ class Controller(Protocol):
     @property
     def predictor_on(self) -> bool: ...
 
-    def step(self, residual_v: np.ndarray, pol_v: np.ndarray, previous_v: np.ndarray) -> np.ndarray:
-        """DM command V(t) (volts) from r(t), the POL w(t) and the previous command V(t-1)."""
+    def step(self, frame: LoopFrame) -> np.ndarray:
+        """DM command V(t) (volts) from the frame's r(t), POL w(t) and previous command V(t-1)."""
         ...
+
+
+class Listener(Protocol):
+    """What learns from the loop's frames (a predictor in training, a recorder): the loop hands it
+    each frame once, whichever controller drives the DM; a controller that has ``observe`` is
+    handed it too, before its ``step``."""
+
+    def observe(self, frame: LoopFrame) -> None: ...
 
 
 class LeakyIntegrator:
@@ -42,8 +63,8 @@ class LeakyIntegrator:
         self.gain = float(gain)
         self.leak = float(leak)
 
-    def step(self, residual_v: np.ndarray, pol_v: np.ndarray, previous_v: np.ndarray) -> np.ndarray:
-        return integrator_command(previous_v, residual_v, self.gain, self.leak)
+    def step(self, frame: LoopFrame) -> np.ndarray:
+        return integrator_command(frame.previous_v, frame.residual_v, self.gain, self.leak)
 
 
 def integrator_rejection(freq_hz: np.ndarray, frame_rate_hz: float, gain: float, leak: float,

@@ -29,6 +29,7 @@ import numpy as np
 
 from ..config.system import ControllerConfig
 from ..errors import UserError
+from . import LoopFrame
 from .eof import EOFPredictor, FitError
 from .law import integrator_command, predictive_command
 from .pol import RingBuffer
@@ -43,87 +44,115 @@ def training_capacity(cfg: ControllerConfig) -> int:
     return cfg.training_frames + cfg.order + lag_frames(cfg.lag)
 
 
-class PredictiveController:
-    """EOF or RLMMSE prediction with a control law; the integrator until it is trained."""
+class EOFStrategy:
+    """EOF (Eq. 4) as trained on the RTC: the training stream stored, the filter fitted once
+    ``training_frames`` frames (with the history and the lag) are stored, and again every
+    ``retrain_every_s`` on the latest frames."""
 
     def __init__(self, cfg: ControllerConfig, actuator_ij: np.ndarray, frame_rate_hz: float,
-                 max_frames: int | None = None, skip_frames: int = 0):
-        if cfg.kind not in ("eof", "rlmmse"):
-            raise ValueError(f"not a predictor: {cfg.kind!r}")
+                 max_frames: int | None = None):
         self.cfg = cfg
-        self.name = cfg.kind
-        self.frame_rate_hz = frame_rate_hz
-        m = len(actuator_ij)
+        self.model = EOFPredictor(cfg.order, cfg.alpha, cfg.lag, cfg.spatial_order, actuator_ij, relative_alpha=True)
+        capacity = training_capacity(cfg) if max_frames is None else min(training_capacity(cfg), max_frames)
+        self.buffer = RingBuffer(max(capacity, 1), len(actuator_ij))
+        self.retrain_frames = int(round(cfg.retrain_every_s * frame_rate_hz))
+        self.trained = False
         self.frames_seen = 0
-        self.skip_frames = int(skip_frames)  # the loop's closing transient is not training data
-        self.enabled = False
         self._since_fit = 0
         self.fit_seconds: list[float] = []
-        if cfg.kind == "eof":
-            self.predictor = EOFPredictor(cfg.order, cfg.alpha, cfg.lag, cfg.spatial_order, actuator_ij,
-                                          relative_alpha=True)
-            capacity = training_capacity(cfg) if max_frames is None else min(training_capacity(cfg), max_frames)
-            self.buffer = RingBuffer(max(capacity, 1), m)
-        else:
-            # RLMMSE keeps its own recent frames; alpha plays the part of its initial ridge delta
-            self.predictor = RLMMSEPredictor(cfg.order, max(cfg.spatial_order, 1), cfg.lag, actuator_ij,
-                                             cfg.forgetting, delta=max(cfg.alpha, 1e-6))
-            self.buffer = None
 
-    @property
-    def predictor_on(self) -> bool:
-        return self.enabled
-
-    # -- training -----------------------------------------------------------------------------
-    def observe(self, residual_v: np.ndarray, pol_v: np.ndarray) -> None:
-        """Ingest one frame of the training stream (POL, or the closed-loop residual), whichever
-        controller drives the DM; EOF is fitted when enough frames are stored or a retrain is due."""
-        if self.skip_frames > 0:
-            self.skip_frames -= 1
-            return
-        sample = residual_v if self.cfg.train_on == "closed_loop" else pol_v
+    def learn(self, sample: np.ndarray) -> None:
+        """Store one frame of the training stream; fit when enough are stored or a retrain is due."""
         self.frames_seen += 1
-        if self.cfg.kind == "rlmmse":
-            self.predictor.update(sample)
-            if not self.enabled and self.predictor.n_updates >= self.cfg.training_frames:
-                self.enabled = True
-                log.info("RLMMSE enabled after %d updates", self.predictor.n_updates)
-            return
         self.buffer.append(sample)
         self._since_fit += 1
-        retrain = int(round(self.cfg.retrain_every_s * self.frame_rate_hz))
-        if (not self.enabled and self.frames_seen >= training_capacity(self.cfg)) or \
-                (self.enabled and retrain > 0 and self._since_fit >= retrain):
+        if (not self.trained and self.frames_seen >= training_capacity(self.cfg)) or \
+                (self.trained and self.retrain_frames > 0 and self._since_fit >= self.retrain_frames):
             self.fit()
 
     def fit(self) -> None:
-        """Fit EOF (Eq. 4) on the latest ``training_frames`` stored frames and enable it."""
+        """Fit EOF (Eq. 4) on the latest ``training_frames`` stored frames."""
         t0 = time.perf_counter()
         try:
-            self.predictor.fit(self.buffer.latest())
+            self.model.fit(self.buffer.latest())
         except FitError as exc:  # follows from the config (alpha, training): the user's to fix
             raise UserError(f"the EOF predictor cannot be fitted on its {len(self.buffer)} training frames "
                             f"with alpha = {self.cfg.alpha:g}: {exc}") from None
         self.fit_seconds.append(time.perf_counter() - t0)
-        self.enabled = True
+        self.trained = True
         self._since_fit = 0
         log.info("EOF fitted on %d frames in %.2f s", len(self.buffer), self.fit_seconds[-1])
 
-    def _prediction(self) -> np.ndarray:
-        if self.cfg.kind == "rlmmse":
-            return self.predictor.predict()
-        return self.predictor.predict(self.buffer.latest(self.cfg.order))
+    def predict(self) -> np.ndarray:
+        """The predicted stream ``lag`` frames ahead, from the latest ``order`` frames."""
+        return self.model.predict(self.buffer.latest(self.cfg.order))
 
-    # -- control ------------------------------------------------------------------------------
-    def step(self, residual_v: np.ndarray, pol_v: np.ndarray, previous_v: np.ndarray) -> np.ndarray:
+
+class RLMMSEStrategy:
+    """RLMMSE (Eqs. 5-7): updated from the first frame, on after ``training_frames`` updates, and
+    updated every frame after (``alpha`` plays the part of its initial ridge delta)."""
+
+    def __init__(self, cfg: ControllerConfig, actuator_ij: np.ndarray, frame_rate_hz: float,
+                 max_frames: int | None = None):
+        self.cfg = cfg
+        self.model = RLMMSEPredictor(cfg.order, max(cfg.spatial_order, 1), cfg.lag, actuator_ij, cfg.forgetting,
+                                     delta=max(cfg.alpha, 1e-6))
+        self.trained = False
+        self.fit_seconds: list[float] = []  # none: it never fits in one go
+
+    def learn(self, sample: np.ndarray) -> None:
+        """One recursive update (Eq. 7)."""
+        self.model.update(sample)
+        if not self.trained and self.model.n_updates >= self.cfg.training_frames:
+            self.trained = True
+            log.info("RLMMSE enabled after %d updates", self.model.n_updates)
+
+    def predict(self) -> np.ndarray:
+        """The predicted stream ``lag`` frames ahead."""
+        return self.model.predict()
+
+
+#: the predictor of each ``kind``: one interface (``learn``, ``trained``, ``predict``, ``fit_seconds``)
+STRATEGIES = {"eof": EOFStrategy, "rlmmse": RLMMSEStrategy}
+
+
+class PredictiveController:
+    """A predictor (:data:`STRATEGIES`) with a control law; the integrator until it is trained."""
+
+    def __init__(self, cfg: ControllerConfig, actuator_ij: np.ndarray, frame_rate_hz: float,
+                 max_frames: int | None = None, skip_frames: int = 0):
+        if cfg.kind not in STRATEGIES:
+            raise ValueError(f"not a predictor: {cfg.kind!r}")
+        self.cfg = cfg
+        self.name = cfg.kind
+        self.strategy = STRATEGIES[cfg.kind](cfg, actuator_ij, frame_rate_hz, max_frames)
+        self.skip_frames = int(skip_frames)  # the loop's closing transient is not training data
+
+    @property
+    def predictor_on(self) -> bool:
+        return self.strategy.trained
+
+    @property
+    def fit_seconds(self) -> list[float]:
+        return self.strategy.fit_seconds
+
+    def observe(self, frame: LoopFrame) -> None:
+        """Learn from one frame of the training stream (its POL, or its closed-loop residual),
+        whichever controller drives the DM (the loop hands each frame once)."""
+        if self.skip_frames > 0:
+            self.skip_frames -= 1
+            return
+        self.strategy.learn(frame.residual_v if self.cfg.train_on == "closed_loop" else frame.pol_v)
+
+    def step(self, frame: LoopFrame) -> np.ndarray:
+        """The DM command (V): the integrator (Eq. 1) until trained, then the law of the predicted
+        command (Eqs. 8, 11 or open; with ``train_on = "closed_loop"``, ``V_pred = V(t-1) - r_pred``)."""
         c = self.cfg
-        closed = c.train_on == "closed_loop"
-        self.observe(residual_v, pol_v)
-        if not self.enabled:
-            return integrator_command(previous_v, residual_v, c.gain, c.leak)
-        predicted = self._prediction()
-        v_pred = previous_v - predicted if closed else predicted
-        return predictive_command(c.law, v_pred, previous_v, residual_v, c.gain, c.leak, c.mixing)
+        if not self.predictor_on:
+            return integrator_command(frame.previous_v, frame.residual_v, c.gain, c.leak)
+        predicted = self.strategy.predict()
+        v_pred = frame.previous_v - predicted if c.train_on == "closed_loop" else predicted
+        return predictive_command(c.law, v_pred, frame.previous_v, frame.residual_v, c.gain, c.leak, c.mixing)
 
 
 def make_controller(cfg: ControllerConfig, actuator_ij: np.ndarray, frame_rate_hz: float,
