@@ -21,15 +21,15 @@ SERVO = ["atmosphere.wind_speed_scale=2.0", "wfs.guide_star_mag_h=5.0", "target.
          "loop.save_vectors=false"]
 # the integrator is [controller] at Keck's settings (the reference config); the predictor's law as
 # the paper's dataset 2 but HO gain as the integrator's, so CL_filt compares like with like
-PRED = ["predictor.gain=0.3", "predictor.mixing=0.5", "predictor.lag=2.0", "predictor.alpha=1.0",
+PRED = ["predictor.gain=0.3", "predictor.mixing=0.5", "predictor.lag=2.0",
         "predictor.ho_gain=0.4"]
 
 
 def cases(quick: bool) -> dict[str, tuple[list[str], int]]:
     t_eof, t_rl, n_pred = (10000, 3000, 3000) if quick else (30000, 5000, 10000)
-    eof = PRED + ["predictor.kind=eof", "predictor.order=10", f"predictor.training_frames={t_eof}"]
-    eof5 = PRED + ["predictor.kind=eof", "predictor.order=5", f"predictor.training_frames={t_eof}"]
-    rl = PRED + ["predictor.kind=rlmmse", f"predictor.training_frames={t_rl}"]
+    eof = PRED + ["predictor.kind=eof", "predictor.alpha=1.0", "predictor.order=10", f"predictor.training_frames={t_eof}"]
+    eof5 = PRED + ["predictor.kind=eof", "predictor.alpha=1.0", "predictor.order=5", f"predictor.training_frames={t_eof}"]
+    rl = PRED + ["predictor.kind=rlmmse", "predictor.delta=1.0", f"predictor.training_frames={t_rl}"]
     vib = ["vibration.frequency_hz=60.0", "vibration.amplitude_mas=3.0", "vibration.axis_deg=30.0",
            "loop.save_vectors=true", "loop.vector_decimation=1"]
     return {

@@ -70,7 +70,7 @@ def _fit_and_predict(ctrl, w_v: np.ndarray, n_train: int, actuator_ij: np.ndarra
     from .control.rlmmse import RLMMSEPredictor
 
     model = RLMMSEPredictor(ctrl.order, max(ctrl.spatial_order, 1), ctrl.lag, actuator_ij, ctrl.forgetting,
-                            ctrl.alpha)
+                            ctrl.delta)
     out = model.run_series(w_v)
     return out, time.perf_counter() - t0
 
@@ -120,11 +120,11 @@ def _jackknife(hold: np.ndarray, pred: np.ndarray) -> tuple[float, float, float]
 
 def evaluate(pol, ctrl, diameter_m: float = KECK_DIAMETER_M,
              volts_to_opd_um: float = KECK_VOLTS_TO_OPD_UM) -> OfflineResult:
-    """Train ``ctrl`` (a predictor's ``ControllerConfig``: kind, order, lag, alpha, ...) on the
+    """Train ``ctrl`` (a predictor's ``ControllerConfig``: kind, order, lag, alpha or delta, ...) on the
     first ``ctrl.training_frames`` frames of ``pol`` (:class:`pipelines.pol_input.PolTelemetry`,
     every loop frame), predict the rest, and compare with holding the last value (module
     docstring). The POL is handed to the predictors in volts (``volts_to_opd_um``, Keck's 0.6)
-    so that RLMMSE's absolute ``alpha`` keeps its meaning."""
+    so that RLMMSE's absolute ``delta`` keeps its meaning."""
     from pipelines.errors import PipelineInputError
 
     if pol.decimation != 1:
@@ -147,7 +147,8 @@ def evaluate(pol, ctrl, diameter_m: float = KECK_DIAMETER_M,
     to_nm = volts_to_opd_um * 1e3
     err_hold = ((target[rows] - w_v[rows]) * to_nm).astype(np.float32)
     err_pred = ((target[rows] - pred_v[rows]) * to_nm).astype(np.float32)
-    summary = {"predictor": ctrl.kind, "order": ctrl.order, "lag_frames": ctrl.lag, "alpha": ctrl.alpha,
+    summary = {"predictor": ctrl.kind, "order": ctrl.order, "lag_frames": ctrl.lag,
+               **({"delta": ctrl.delta} if ctrl.kind == "rlmmse" else {"alpha": ctrl.alpha}),
                "spatial_order": ctrl.spatial_order, "train_frames": n_train, "test_frames": n_test,
                "first_test_frame": first, "frame_rate_hz": pol.frame_rate_hz, "actuators": int(pol.pol_m.shape[1]),
                "fit_seconds": fit_s, "telemetry": pol.path, "telemetry_kind": pol.kind,

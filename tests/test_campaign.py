@@ -108,6 +108,7 @@ def two_runs(tmp_path_factory):
     return cfg, outs
 
 
+@pytest.mark.slow
 def test_outputs_of_a_campaign(two_runs):
     _, outs = two_runs
     out = outs[1][0]
@@ -139,6 +140,7 @@ def test_outputs_of_a_campaign(two_runs):
     assert not (out / ".work").exists() and not (out / ".lock").exists()
 
 
+@pytest.mark.slow
 def test_same_summary_whatever_the_number_of_workers(two_runs):
     """The same summary, and the same cubes and telemetry bit for bit, with 1 and 2 workers."""
     from astropy.io import fits
@@ -159,6 +161,7 @@ def test_same_summary_whatever_the_number_of_workers(two_runs):
                     np.testing.assert_array_equal(ha.data, hb.data, err_msg=str(rel))
 
 
+@pytest.mark.slow
 def test_rerun_needs_resume_and_resume_skips_complete_datasets(two_runs):
     cfg, outs = two_runs
     out = outs[1][0]
@@ -182,6 +185,7 @@ def test_a_live_lock_keeps_a_second_run_out(tmp_path):
     assert not (out / "manifest.json").exists()
 
 
+@pytest.mark.slow
 def test_killed_run_loses_no_completed_dataset_and_resumes(tmp_path):
     cfg = write(tmp_path, TWO)
     out = tmp_path / "out"
@@ -216,6 +220,7 @@ def test_killed_run_loses_no_completed_dataset_and_resumes(tmp_path):
     assert len((out / "summary.csv").read_text().strip().splitlines()) == 3
 
 
+@pytest.mark.slow
 def test_a_failing_dataset_is_reported_and_the_others_complete(tmp_path):
     text = TWO.replace('[dataset.predictor]\nmixing = 0.3', '[dataset.predictor]\nmixing = 1.0\ngain = 3.0\nlaw = "integral"')
     cfg = write(tmp_path, text)
@@ -237,6 +242,7 @@ replicas = 2
 """
 
 
+@pytest.mark.slow
 def test_replicas_run_as_tasks_combine_and_resume_one_by_one(tmp_path):
     """Two replicas of a paired dataset: DIR/a/r00 and r01 (different seeds: different cubes),
     a combined contrast.csv and one summary row whose gain lies in its interval; a replica

@@ -229,3 +229,32 @@ def test_a_corrupt_calibration_cache_is_recomputed(tmp_path, monkeypatch):
     path.write_bytes(data[:len(data) // 3])
     again = build_system(cfg)
     assert again.calibration.key == key and again.calibration.im.shape[1] == 40
+
+
+@pytest.mark.parametrize("section, extra, match", [
+    ("controller", {"order": 3}, r"controller\.order is a key of eof and rlmmse, not of controller\.kind = \"integrator\""),
+    ("predictor", {"kind": "eof", "forgetting": 0.9}, r"predictor\.forgetting is a key of rlmmse, not of predictor\.kind = \"eof\""),
+    ("predictor", {"kind": "rlmmse", "alpha": 1.0}, r"RLMMSE's initial ridge is predictor\.delta"),
+    ("predictor", {"kind": "eof", "delta": 1.0}, r"EOF's ridge is predictor\.alpha"),
+    ("predictor", {"gain": 0.3}, r"predictor\.kind is missing: it must be \"eof\" or \"rlmmse\""),
+    ("predictor", {"kind": "integrator"}, r"predictor\.kind = 'integrator' is invalid"),
+])
+def test_a_controller_section_takes_its_own_kinds_keys_only(section, extra, match):
+    """A config per controller (discriminated on kind): a key of another kind, a [predictor]
+    without a kind or that is the integrator (it would never train, so observe never swapped),
+    each one sentence naming the key."""
+    data = {section: extra} if section == "controller" else {"predictor": extra}
+    with pytest.raises(ConfigError, match=match):
+        config_from_dict(data)
+
+
+def test_switching_a_kind_with_set_drops_the_old_kinds_keys():
+    """`--set predictor.kind=rlmmse` on the reference config (written for EOF, with its alpha and
+    retrain_every_s) gives an RLMMSE predictor with the file's shared keys and its own defaults;
+    a key the overrides give is kept, and checked."""
+    from e2e.config import RLMMSEConfig
+
+    cfg = load_config(ROOT / "configs" / "keck_pywfs.toml", ["predictor.kind=rlmmse", "predictor.delta=2.0"])
+    assert isinstance(cfg.predictor, RLMMSEConfig) and cfg.predictor.delta == 2.0 and cfg.predictor.order == 10
+    with pytest.raises(ConfigError, match=r"predictor\.alpha is a key of eof"):
+        load_config(ROOT / "configs" / "keck_pywfs.toml", ["predictor.kind=rlmmse", "predictor.alpha=2.0"])

@@ -171,6 +171,7 @@ def test_a_manifest_never_makes_pwfc_remove_a_file_outside_its_folder(configs, t
     assert outside.read_text() == "keep" and (tmp_path / "elsewhere" / "x").read_text() == "keep"
 
 
+@pytest.mark.slow
 def test_observe_raw_rerun_with_fewer_frames_leaves_no_stale_file(configs, tmp_path, capsys):
     out = tmp_path / "obs"
     assert main(argv("observe", configs, out) + ["--raw"]) == 0
@@ -286,6 +287,7 @@ def test_resume_reads_a_damaged_manifest_as_one_sentence_and_changes_nothing(cas
         assert snapshot(out) == before
 
 
+@pytest.mark.slow
 def test_resume_replaces_a_rerun_dataset_s_files_and_the_older_figures_only(campaign, configs, tmp_path):
     """A dataset the manifest does not mark complete is run again: its older files go (one it
     no longer writes too), as do the older tables and figures; a file of the user's in the
@@ -305,6 +307,7 @@ def test_resume_replaces_a_rerun_dataset_s_files_and_the_older_figures_only(camp
     assert (out / "a" / "mine.txt").read_text() == "mine"
 
 
+@pytest.mark.slow
 def test_run_overwrite_removes_only_the_listed_files(campaign, configs, tmp_path):
     out = copy(campaign, tmp_path)
     (out / "notes.txt").write_text("mine")

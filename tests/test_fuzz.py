@@ -34,9 +34,19 @@ def toml_value(v) -> str:
 
 def leaves() -> list[tuple[str, str]]:
     """(section, key) of every scalar setting of a default config with a [predictor]."""
-    data = Config(predictor={}).model_dump(mode="json")
-    return sorted((section, key) for section, values in data.items() if isinstance(values, dict)
-                  for key, value in values.items() if not isinstance(value, (dict, list)) or value == [])
+    out = set()
+    for kind in ("eof", "rlmmse"):  # the predictor's keys of either kind
+        data = Config(predictor={"kind": kind}).model_dump(mode="json")
+        out |= {(section, key) for section, values in data.items() if isinstance(values, dict)
+                for key, value in values.items() if not isinstance(value, (dict, list)) or value == []}
+    return sorted(out)
+
+
+def _predictor_kind(key: str) -> str:
+    """The predictor kind that has ``key`` (EOF where both have it)."""
+    from e2e.config import EOFConfig
+
+    return "eof" if key in EOFConfig.model_fields else "rlmmse"
 
 
 def cases() -> list[tuple[str, str, object]]:
@@ -46,7 +56,9 @@ def cases() -> list[tuple[str, str, object]]:
 def _check(section: str, key: str, value, tmp_path, capsys) -> int:
     config = tmp_path / "c.toml"
     config.write_text(f"[{section}]\n{key} = {toml_value(value)}\n[predictor]\nkind = \"eof\"\n"
-                      if section != "predictor" else f"[predictor]\n{key} = {toml_value(value)}\n")
+                      if section != "predictor" else
+                      f"[predictor]\n{key} = {toml_value(value)}\n" + ("" if key == "kind" else
+                                                                         f"kind = \"{_predictor_kind(key)}\"\n"))
     code = main(["validate", str(config)])
     err = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("pwfc: warning:")]
     assert code in (0, 2)

@@ -11,7 +11,12 @@ NOTEBOOKS = [FOLDER / name for name in ("explore_loop.ipynb", "tiny_campaign.ipy
 that lists them (so none is left unrun)."""
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+#: the campaign notebook runs a Dask campaign: with the slow tests (``--runslow``)
+SLOW_NOTEBOOKS = {"tiny_campaign.ipynb"}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW_NOTEBOOKS else p
+                                  for p in NOTEBOOKS], ids=lambda p: p.name)
 def test_notebook_runs(path, monkeypatch):
     monkeypatch.setenv("PWFC_NOTEBOOK_TINY", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")

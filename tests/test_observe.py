@@ -296,6 +296,7 @@ def test_segmented_frames_have_the_statistics_of_the_exact_mode_on_the_wind_matc
     assert var_one / var_exact > 1.5
 
 
+@pytest.mark.slow
 def test_exposure_frames_have_the_statistics_of_the_exact_mode(tmp_path):
     """The default sky (translating, boiling), 2 s frames of the tiny integrator at 2-6 lambda/D,
     72 each: exact (2000 AO frames a frame) against 10 segments of 20 frames composed with the

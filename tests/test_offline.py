@@ -43,7 +43,7 @@ def test_the_gain_of_an_ar1_is_sqrt_2_over_1_plus_a_to_the_lag(kind, a, lag):
 
     keys = dict(kind=f"'{kind}'", order=2, lag=lag, training_frames=4000)
     if kind == "rlmmse":
-        keys.update(spatial_order=1, alpha=1e-3)
+        keys.update(spatial_order=1, delta=1e-3)
     res = evaluate(pol_of(ar1(24000, a)), predictor(**keys)).summary
     # the least-squares fit's excess error, p / (l - p) of the optimum's variance (p regressors:
     # EOF all 16 actuators x order 2; RLMMSE one actuator's 2, refitted as it runs)

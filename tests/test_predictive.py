@@ -107,7 +107,7 @@ def test_control_laws_follow_eqs_8_and_11():
     """The laws (e2e.control.law, which the loop and its linear model in e2e.stability both call)
     against the paper's equations written out, with the numbers of one frame: Eq. 8, m = 0.4,
     g = 0.3, k = 0.99; Eq. 11; pure prediction; and the controller that uses them."""
-    from e2e.config import ControllerConfig
+    from e2e.config import EOFConfig
     from e2e.control.law import integrator_command, predictive_command
 
     ij = np.array([[0, 0], [0, 1], [1, 0]])
@@ -119,22 +119,22 @@ def test_control_laws_follow_eqs_8_and_11():
             ("integral", [0.69 * 1.0 + 0.3 * 0.5, 0.69 * 2.0 + 0.3 * 0.4, 0.69 * -1.0 + 0.3 * 0.3]),
             ("open", v_pred)):
         np.testing.assert_allclose(predictive_command(law, v_pred, prev, r, 0.3, 0.99, 0.4), expected)
-        cfg = ControllerConfig(kind="eof", law=law, mixing=0.4, gain=0.3, leak=0.99, order=2, training_frames=10)
+        cfg = EOFConfig(law=law, mixing=0.4, gain=0.3, leak=0.99, order=2, training_frames=10)
         ctrl = PredictiveController(cfg, ij, 1000.0)
         ctrl.strategy.trained, ctrl.strategy.model = True, FixedPredictor(v_pred)
         ctrl.strategy.buffer.append(np.zeros(3))
         np.testing.assert_allclose(ctrl.step(LoopFrame(0.0, r, pol, pol, prev)), expected)
     # trained on closed-loop residuals: the predicted residual is cancelled from the register
-    cfg = ControllerConfig(kind="eof", law="open", train_on="closed_loop", order=2, training_frames=10)
+    cfg = EOFConfig(law="open", train_on="closed_loop", order=2, training_frames=10)
     ctrl = PredictiveController(cfg, ij, 1000.0)
     ctrl.strategy.trained, ctrl.strategy.model = True, FixedPredictor(np.array([0.1, 0.1, 0.1]))
     np.testing.assert_allclose(ctrl.step(LoopFrame(0.0, r, pol, pol, prev)), prev - 0.1)
 
 
 def test_untrained_predictor_runs_its_integrator():
-    from e2e.config import ControllerConfig
+    from e2e.config import EOFConfig
 
-    cfg = ControllerConfig(kind="eof", gain=0.3, leak=0.99, order=2, training_frames=100)
+    cfg = EOFConfig(gain=0.3, leak=0.99, order=2, training_frames=100)
     ctrl = PredictiveController(cfg, np.array([[0, 0], [0, 1]]), 1000.0)
     r, prev = np.array([0.1, 0.2]), np.array([1.0, -1.0])
     frame = LoopFrame(0.0, r, np.zeros(2), np.zeros(2), prev)
@@ -204,12 +204,12 @@ def test_simulate_with_predictor_trains_on_the_integrator_then_swaps():
 def test_an_eof_fit_that_cannot_be_made_is_a_user_error():
     """alpha = 0 on degenerate telemetry (an actuator that never moves): Eq. 4 has no solution; the
     run stops with one sentence (exit 2, not retried by a campaign), not a LinAlgError."""
-    from e2e.config import ControllerConfig
+    from e2e.config import EOFConfig
     from e2e.control.predictive import PredictiveController
     from e2e.errors import UserError
 
     ij = np.array([[0, 0], [0, 1], [1, 0]])
-    cfg = ControllerConfig(kind="eof", order=2, alpha=0.0, lag=1.0, training_frames=50)
+    cfg = EOFConfig(order=2, alpha=0.0, lag=1.0, training_frames=50)
     ctrl = PredictiveController(cfg, ij, 1000.0)
     rng = np.random.default_rng(0)
     with pytest.raises(UserError, match="cannot be fitted on its .* training frames with alpha = 0"):

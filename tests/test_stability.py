@@ -140,6 +140,7 @@ def reference_system():
     return system, zonal_interaction_matrix(system.wfs, system.dm)
 
 
+@pytest.mark.slow
 def test_every_config_setting_is_stable(reference_system):
     """Spectral radius below 1 for every controller setting in configs/ (HO gain 0-0.4, CoF 3-5,
     212-350 modes), on the reference system with the 1.7-frame delay."""
@@ -203,6 +204,7 @@ def test_the_fourier_step_filter_with_ho_gain_0_is_unstable(reference_system):
         assert loop_spectral_radius(cm, d, 2.5, 0.99, 1.7) > 1.0  # too much gain
 
 
+@pytest.mark.slow
 def test_ho_gain_0_keeps_a_flat_dm_rms_for_3_s():
     """The reference system (H = 5, the default sky), 3 s: the DM RMS with HO gain 0 follows
     that with HO gain 0.4 on the same turbulence (the DM RMS itself follows the seeing's

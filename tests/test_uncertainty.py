@@ -71,6 +71,7 @@ def test_gain_intervals_cover_the_true_gain(rho):
     assert coverage(at3, 0.95) == pytest.approx(0.95, abs=0.05)
 
 
+@pytest.mark.slow
 def test_pair_pipeline_intervals_cover_the_true_gain_through_adi():
     """The same through the whole pipeline (median ADI, fake companions on 2 branches, the
     contrast curves and process_pair's estimates) on tiny cubes; fewer draws (30: binomial sd

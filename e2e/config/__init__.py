@@ -13,15 +13,16 @@ from pydantic import Field, model_validator
 
 from ..actuators import controlled_actuators
 
-from .base import ConfigError, Section, apply_overrides, read_toml, validate_model
+from .base import ConfigError, Section, apply_overrides, parse_override, read_toml, validate_model
 from .science import CompanionConfig, ObservationConfig, ScienceConfig, TargetConfig
-from .system import (POL_BUFFER_FRAMES, AtmosphereConfig, CalibrationConfig, ControllerConfig, DMConfig,
+from .system import (CONTROLLER_KINDS, POL_BUFFER_FRAMES, AtmosphereConfig, CalibrationConfig, ControllerConfig, DMConfig,
+                     EOFConfig, IntegratorConfig, PredictorConfig, RLMMSEConfig, foreign_key_problem,
                      LoopConfig, TelescopeConfig, VibrationConfig, WFSConfig)
 
 __all__ = [
     "burn_in_frames", "require_observable",
     "Config", "ConfigError", "load_config", "config_from_dict", "config_warnings", "distinct_warnings", "eof_regressors", "AtmosphereConfig", "CalibrationConfig",
-    "ControllerConfig", "DMConfig", "LoopConfig", "TelescopeConfig", "VibrationConfig", "WFSConfig",
+    "ControllerConfig", "IntegratorConfig", "EOFConfig", "RLMMSEConfig", "PredictorConfig", "DMConfig", "LoopConfig", "TelescopeConfig", "VibrationConfig", "WFSConfig",
     "POL_BUFFER_FRAMES", "ObservationConfig", "ScienceConfig", "TargetConfig", "CompanionConfig",
 ]
 
@@ -41,13 +42,30 @@ class Config(Section):
     wfs: WFSConfig = Field(default_factory=WFSConfig)
     dm: DMConfig = Field(default_factory=DMConfig)
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
-    controller: ControllerConfig = Field(default_factory=ControllerConfig)
+    controller: ControllerConfig = Field(default_factory=IntegratorConfig)
     loop: LoopConfig = Field(default_factory=LoopConfig)
-    predictor: ControllerConfig | None = Field(None, description=(
+    predictor: PredictorConfig | None = Field(None, description=(
         "controller swapped in after [controller] (pwfc observe; pwfc simulate when given)"))
     observation: ObservationConfig = Field(default_factory=ObservationConfig)
     science: ScienceConfig = Field(default_factory=ScienceConfig)
     target: TargetConfig = Field(default_factory=TargetConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _controller_kinds(cls, data):
+        """Each controller section has a kind ([controller] the integrator unless it says) and only
+        that kind's keys: one sentence naming the key otherwise."""
+        if not isinstance(data, dict):
+            return data
+        for section, kinds in (("controller", tuple(CONTROLLER_KINDS)), ("predictor", ("eof", "rlmmse"))):
+            value = data.get(section)
+            if isinstance(value, dict):
+                problem = foreign_key_problem(section, value, kinds)
+                if problem:
+                    raise ValueError(problem)
+                if "kind" not in value:
+                    data = {**data, section: {**value, "kind": "integrator"}}
+        return data
 
     @model_validator(mode="before")
     @classmethod
@@ -200,7 +218,24 @@ def config_from_dict(data: dict, source: str = "", overrides: list[str] | tuple[
                      settings: dict | None = None) -> Config:
     """Validate a config given as a dict (e.g. read from TOML), after applying overrides
     (``--set`` texts) and settings (``{"section.key": value}``)."""
-    return validate_model(Config, apply_overrides(data, overrides, settings), source)
+    return validate_model(Config, switch_kinds(apply_overrides(data, overrides, settings), overrides, settings), source)
+
+
+def switch_kinds(data: dict, overrides=(), settings: dict | None = None) -> dict:
+    """``data`` with the keys of its other kind dropped from a controller section whose ``kind``
+    an override or a setting changes (``--set predictor.kind=rlmmse`` on a file written for EOF
+    drops its ``alpha`` and ``retrain_every_s``), but no key an override or a setting gives."""
+    given = [parse_override(text)[0] for text in overrides or ()] + [key.split(".") for key in settings or {}]
+    for path in given:
+        if len(path) != 2 or path[1] != "kind" or path[0] not in ("controller", "predictor"):
+            continue
+        section = data.get(path[0])
+        model = CONTROLLER_KINDS.get(section.get("kind")) if isinstance(section, dict) else None
+        if model is None:
+            continue
+        keep = {p[1] for p in given if len(p) == 2 and p[0] == path[0]}
+        data = {**data, path[0]: {k: v for k, v in section.items() if k in model.model_fields or k in keep}}
+    return data
 
 
 def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = (), settings: dict | None = None) -> Config:

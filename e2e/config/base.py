@@ -26,6 +26,10 @@ class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True, validate_default=True, allow_inf_nan=False)
 
 
+#: the tags pydantic adds to the location of an error in a controller section (its kind)
+CONTROLLER_TAGS = ("integrator", "eof", "rlmmse")
+
+
 def _field_path(loc: tuple) -> str:
     parts = []
     for item in loc:
@@ -52,7 +56,8 @@ def format_validation_error(err: ValidationError, data: dict | None = None, sour
     # pydantic adds the union member / tagged type to the location; keep only real keys
     clean = []
     for item in loc:
-        if isinstance(item, str) and ("[" in item or item in ("float", "int", "str", "bool", "list")):
+        if isinstance(item, str) and ("[" in item or item in ("float", "int", "str", "bool", "list")
+                                      or item in CONTROLLER_TAGS):
             continue
         clean.append(item)
     path = _field_path(tuple(clean))

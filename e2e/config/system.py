@@ -4,7 +4,7 @@ field's description says where its default comes from. Units are in the names.
 """
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal, Union
 
 import numpy as np
 
@@ -283,10 +283,11 @@ optimum of a scan; KL 1e-3, no truncation (its IM's smallest singular value is 0
 largest on the reference system)."""
 
 
-class ControllerConfig(Section):
-    """Controller: the leaky integrator (Eq. 1) or a predictor (EOF Eq. 4, RLMMSE Eqs. 5-7)."""
+class _ControllerKeys(Section):
+    """The keys every controller has: its gain and leak, its modes and their LO/HO gains, the lag
+    of its POL."""
 
-    kind: Literal["integrator", "eof", "rlmmse"] = Field("integrator", description="controller")
+    kind: str = Field("integrator", description="controller")  # each kind's own Literal below
     gain: float = Field(0.4, ge=0, le=10, description="integrator gain g (paper: 0.4, tuned with seeing)")
     leak: float = Field(0.99, ge=0, le=1, description="integrator leak k (paper: 0.99)")
     num_modes: int = Field(300, ge=1, le=2000, description=(
@@ -296,7 +297,26 @@ class ControllerConfig(Section):
     ho_gain: float = Field(0.4, ge=0, le=5, description="modal gain above cutoff_lod (paper: 0.4)")
     cutoff_lod: float = Field(5.0, ge=0, le=50, description=(
         "LO/HO split in Fourier space (lambda/D; paper: 5 = the modulation radius)"))
-    # predictor keys (issue 3)
+    lag: float = Field(2.0, ge=1.0, le=20, description=(
+        "POL lag and a predictor's horizon (frames, may be fractional, >= 1 since the POL needs a past "
+        "command; paper: 2 beats 1 when the true delay is 1.7)"))
+    pol_modal_gains: bool = Field(True, description=(
+        "reconstruct the POL residual with the CM's LO/HO modal gains, as the paper does (\"the filtered "
+        "POL DM commands\", Sec. 3.2.1): with HO gain 0 the HO modes are then neither controlled nor "
+        "predicted, and the full ratios are 1.0 as in Table 1. false: the controlled modes at unit gain, "
+        "an unbiased estimate of the turbulence, which lets a predictor control modes the integrator "
+        "leaves alone"))
+
+
+class IntegratorConfig(_ControllerKeys):
+    """The leaky integrator (Eq. 1)."""
+
+    kind: Literal["integrator"] = Field("integrator", description="controller")
+
+
+class _PredictorKeys(_ControllerKeys):
+    """The keys every predictor has: its control law, its history, its training."""
+
     law: Literal["mix", "integral", "open"] = Field("mix", description=(
         "'mix': Eq. 8 semi-open-loop mixing; 'integral': Eq. 11 closed loop with integral action; "
         "'open': pure prediction (m = 1)"))
@@ -304,25 +324,8 @@ class ControllerConfig(Section):
     order: int = Field(10, ge=1, le=100, description="temporal order n of the history vector (paper: 10)")
     spatial_order: int = Field(0, ge=0, le=21, description=(
         "s x s actuator neighbourhood as regressors (odd); 0 = all actuators, as EOF at Keck"))
-    lag: float = Field(2.0, ge=1.0, le=20, description=(
-        "prediction horizon and POL lag (frames, may be fractional, >= 1 since the POL needs a past "
-        "command; paper: 2 beats 1 when the true delay is 1.7)"))
-    alpha: float = Field(1.0, ge=0, le=1e6, description=(
-        "EOF regulariser alpha of Eq. 4, relative to the data: alpha x the mean square of the training "
-        "POL (one frame's mean regressor power, V^2) is added to the diagonal of D D^T, so alpha = 1 "
-        "weighs like one frame against the training_frames frames whatever the seeing (paper: alpha = 1 "
-        "on Keck's POL in volts, of the order of 1 V RMS, about the same). RLMMSE: its initial ridge delta, "
-        "absolute"))
     training_frames: int = Field(60_000, ge=10, le=POL_BUFFER_FRAMES, description=(
         "POL frames used to train the predictor (paper: 60 000 = 1 min for EOF, a few 1000 for RLMMSE)"))
-    retrain_every_s: float = Field(0.0, ge=0, le=3600, description="retrain EOF on the latest frames every so many s; 0 = never")
-    forgetting: float = Field(1.0, gt=0, le=1, description="RLMMSE forgetting factor (1 = none)")
-    pol_modal_gains: bool = Field(True, description=(
-        "reconstruct the POL residual with the CM's LO/HO modal gains, as the paper does (\"the filtered "
-        "POL DM commands\", Sec. 3.2.1): with HO gain 0 the HO modes are then neither controlled nor "
-        "predicted, and the full ratios are 1.0 as in Table 1. false: the controlled modes at unit gain, "
-        "an unbiased estimate of the turbulence, which lets a predictor control modes the integrator "
-        "leaves alone"))
     train_on: Literal["pol", "closed_loop"] = Field("pol", description=(
         "train on POL commands (paper) or on closed-loop residuals (its proposed cure for the 60 Hz peak)"))
 
@@ -332,6 +335,54 @@ class ControllerConfig(Section):
         if v != 0 and v % 2 == 0:
             raise ValueError("must be 0 (all actuators) or odd (1, 3, 5, ...)")
         return v
+
+
+class EOFConfig(_PredictorKeys):
+    """EOF, the batch least-squares predictor of Eq. 4."""
+
+    kind: Literal["eof"] = Field("eof", description="controller")
+    alpha: float = Field(1.0, ge=0, le=1e6, description=(
+        "regulariser alpha of Eq. 4, relative to the data: alpha x the mean square of the training POL "
+        "(one frame's mean regressor power, V^2) is added to the diagonal of D D^T, so alpha = 1 weighs "
+        "like one frame against the training_frames frames whatever the seeing (paper: alpha = 1 on "
+        "Keck's POL in volts, of the order of 1 V RMS, about the same)"))
+    retrain_every_s: float = Field(0.0, ge=0, le=3600, description="retrain on the latest frames every so many s; 0 = never")
+
+
+class RLMMSEConfig(_PredictorKeys):
+    """RLMMSE, the recursive predictor of Eqs. 5-7."""
+
+    kind: Literal["rlmmse"] = Field("rlmmse", description="controller")
+    delta: float = Field(1.0, ge=0, le=1e6, description=(
+        "initial ridge delta of the recursion, absolute (V^2; the inverse covariance starts at I / delta)"))
+    forgetting: float = Field(1.0, gt=0, le=1, description="forgetting factor (1 = none)")
+
+
+#: the config of each controller ``kind``
+CONTROLLER_KINDS = {"integrator": IntegratorConfig, "eof": EOFConfig, "rlmmse": RLMMSEConfig}
+ControllerConfig = Annotated[Union[IntegratorConfig, EOFConfig, RLMMSEConfig], Field(discriminator="kind")]
+"""A ``[controller]`` or ``[predictor]`` section: one of :data:`CONTROLLER_KINDS`, each with its own keys."""
+PredictorConfig = Annotated[Union[EOFConfig, RLMMSEConfig], Field(discriminator="kind")]
+"""A ``[predictor]`` section: EOF or RLMMSE."""
+
+
+def foreign_key_problem(section: str, data: dict, kinds: tuple[str, ...]) -> str | None:
+    """The sentence for a controller section ``data`` (a dict, as read) with no kind, a kind not
+    among ``kinds``, or a key its kind does not have; None when it is sound."""
+    kind = data.get("kind", "integrator" if "integrator" in kinds else None)
+    allowed = " or ".join(f'"{k}"' for k in kinds)
+    if kind is None:
+        return f"{section}.kind is missing: it must be {allowed}"
+    if kind not in kinds:
+        return f"{section}.kind = {kind!r} is invalid: it must be {allowed}"
+    own = CONTROLLER_KINDS[kind].model_fields
+    for key in data:
+        owners = [k for k, model in CONTROLLER_KINDS.items() if key in model.model_fields]
+        if key not in own and owners:
+            hint = (f"; RLMMSE's initial ridge is {section}.delta (absolute)" if key == "alpha" and kind == "rlmmse"
+                    else f"; EOF's ridge is {section}.alpha (relative)" if key == "delta" and kind == "eof" else "")
+            return (f"{section}.{key} is a key of {' and '.join(owners)}, not of {section}.kind = \"{kind}\"{hint}")
+    return None
 
 
 class LoopConfig(Section):

@@ -90,13 +90,13 @@ class EOFStrategy:
 
 class RLMMSEStrategy:
     """RLMMSE (Eqs. 5-7): updated from the first frame, on after ``training_frames`` updates, and
-    updated every frame after (``alpha`` plays the part of its initial ridge delta)."""
+    updated every frame after; ``delta`` its initial ridge."""
 
     def __init__(self, cfg: ControllerConfig, actuator_ij: np.ndarray, frame_rate_hz: float,
                  max_frames: int | None = None):
         self.cfg = cfg
         self.model = RLMMSEPredictor(cfg.order, max(cfg.spatial_order, 1), cfg.lag, actuator_ij, cfg.forgetting,
-                                     delta=max(cfg.alpha, 1e-6))
+                                     delta=max(cfg.delta, 1e-6))
         self.trained = False
         self.fit_seconds: list[float] = []  # none: it never fits in one go
 
