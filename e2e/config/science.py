@@ -53,7 +53,7 @@ class ObservationConfig(Section):
         "predictor is trained first, then both controllers run on the same stretch of sky (the "
         "same turbulence, quasi-statics and parallactic angles; the photon and read noise draws fall out "
         "of step once the halves' rates differ, so they are independent), an A/B "
-        "comparison no telescope can make (choice of the user; README).")
+        "comparison no telescope can make (choice of the user; docs/STATISTICS.md).")
     field_rotation: bool = Field(True, description="The sky rotates (pupil tracking on sky); false: an "
                                  "internal source (daytime tests), constant angles, so the pipelines use "
                                  "the paper's raw noise curves instead of ADI.")
@@ -161,7 +161,7 @@ class ScienceConfig(Section):
         "the segment's sky time (new turbulence) and burn_in_frames, so that a frame averages this "
         "many independent speckle realisations instead of one. None: one segment per snapshot, at "
         "most 10 (choice: 10 segments of a 27 s frame are 4-5 s apart, many speckle lifetimes, and "
-        "each jump costs new screens; README, \"Frames\"). 1 with ao_seconds_per_frame = itime_s x "
+        "each jump costs new screens; docs/AO.md, \"The NIRC2 frames\"). 1 with ao_seconds_per_frame = itime_s x "
         "coadds is the exact mode."
     )
     burn_in_frames: int = Field(

@@ -200,7 +200,7 @@ class WFSConfig(Section):
         "points on the modulation circle, the first at 0 deg. 32 = ceil(2 pi x 5), 1 lambda/D apart, "
         "converge to the continuous modulation (tests/test_pywfs.py); SPECULA refuses fewer than 2 pi r, "
         "OOPAO uses 4 ceil(2 pi r / 4) = 32. hcipy's default 12 (2.6 lambda/D apart) senses tip/tilt "
-        "2.3x too strongly and is 1.9x faster: allowed for tests and benchmarks, pwfc validate warns"))
+        "2.3x too strongly: allowed for tests and benchmarks, pwfc validate warns"))
     frame_rate_hz: float = Field(1000.0, gt=0, le=20000, description="loop frame rate (Hz; paper: 1 kHz)")
     guide_star_mag_h: float = Field(5.0, ge=-2, le=20, description=(
         "guide star H magnitude (paper: Strehl > 65 % at H = 5; on sky H = 4.24, 6.1, 6.77)"))
@@ -252,12 +252,9 @@ class CalibrationConfig(Section):
     poke_nm: float = Field(10.0, gt=0, le=1000, description="RMS OPD of each push and pull (nm)")
     rcond: float | None = Field(None, gt=0, lt=1, description=(
         "singular values below rcond x the largest are dropped when inverting the interaction matrix; "
-        "unset: the basis's own, 1e-3 for 'kl' and 0.05 for 'zernike' (effective_rcond). Zernike: modes "
-        "defined on the circle but sensed on the hexagonal, obscured Keck pupil make the 350-mode matrix "
-        "ill-conditioned (condition number 1.1e4). On the reference system (32 modulation points, 1 s, the "
-        "default turbulence of that version) 0.01 does not close the loop and 0.02, 0.03, 0.05, 0.07, 0.1 "
-        "gave H Strehl 0.76, 0.77, 0.80, 0.79, 0.001 at H = 5 (0.74, 0.76, 0.79, 0.78 at H = 8): 0.05, the "
-        "optimum, away from the cliff near 0.1; with 12 points 0.1 was the optimum. KL: the IM is well conditioned (condition number 15; its smallest singular values, 0.068 of the largest, are tip and tilt), so every rcond below 0.068 gives the same pinv and 1e-3 truncates nothing; on the reference system (0.5 s, H = 5) it gives H Strehl 0.88, rcond 0.1 (which drops tip and tilt) 0.48, and the Zernike basis at 0.05 0.80 (docs/SOURCES.md). "
+        "unset: the basis's own, 1e-3 for 'kl' (its interaction matrix is well conditioned: nothing is "
+        "truncated) and 0.05 for 'zernike' (ill-conditioned on the Keck pupil), each chosen by scans on "
+        "the reference system (docs/AO.md, docs/SOURCES.md). "
         "Our choice, not Keck's"))
     kl_outer_scale_m: float = Field(20.0, gt=0, le=1e4, description=(
         "von Karman outer scale (m) of the turbulence whose covariance the KL modes diagonalise; 20 m: "
@@ -288,7 +285,7 @@ class _ControllerKeys(Section):
     of its POL."""
 
     kind: str = Field("integrator", description="controller")  # each kind's own Literal below
-    gain: float = Field(0.4, ge=0, le=10, description="integrator gain g (paper: 0.4, tuned with seeing)")
+    gain: float = Field(0.4, ge=0, le=10, description="integrator gain g (paper: 0.4)")
     leak: float = Field(0.99, ge=0, le=1, description="integrator leak k (paper: 0.99)")
     num_modes: int = Field(300, ge=1, le=2000, description=(
         "controlled modes, the first of the calibration's basis (paper: 300 Zernikes in July); clamped to "
