@@ -184,7 +184,8 @@ def check_simulation(cfg: Config, seconds: float, predictor: bool, label: str) -
 
 
 def simulate(cfg: Config, seconds: float | None = None, predictor: bool = False,
-             progress: Callable[[int], None] | None = None, slopes: bool = False) -> Run:
+             progress: Callable[[int], None] | None = None, slopes: bool = False, out: str | Path | None = None,
+             aot: str | None = None, overwrite: bool = False, _labels: dict | None = None) -> Run:
     """Run the closed loop, as ``pwfc simulate``.
 
     Parameters
@@ -201,6 +202,14 @@ def simulate(cfg: Config, seconds: float | None = None, predictor: bool = False,
     slopes : bool
         Keep the WFS slopes of every saved frame too, for :meth:`Run.write_aot`
         (``pwfc simulate --aot``).
+    out : str or Path, optional
+        Write ``telemetry.fits`` and ``summary.json`` into this folder (docs/FORMATS.md): new or
+        empty (created), or the output of an earlier ``simulate`` with ``overwrite``; anything
+        else raises :class:`e2e.errors.FolderError` before the run. None: no files.
+    aot : str, optional
+        With ``out``, also write the run as the AOT file ``out/aot`` (a name ending in ``.fits``).
+    overwrite : bool
+        Replace an earlier ``simulate`` output in ``out`` (the files its manifest lists only).
 
     Returns
     -------
@@ -208,15 +217,50 @@ def simulate(cfg: Config, seconds: float | None = None, predictor: bool = False,
         Telemetry, summary (with ``integrator``, ``predictor`` and ``ratios`` when
         ``predictor``), :meth:`Run.psd` and :meth:`Run.write_aot`.
     """
+    from pwfc_files.folders import API
+
+    from .io import OutputFolder, atomic_write_json
     from .simulation import simulate as _simulate
 
+    labels = _labels or API
     check_simulation(cfg, cfg.loop.seconds if seconds is None else seconds, predictor,
-                     f"seconds = {seconds}" if seconds is not None else f"loop.seconds = {cfg.loop.seconds}")
+                     (f"{labels.get('seconds', 'seconds =')} {seconds}" if seconds is not None
+                      else f"loop.seconds = {cfg.loop.seconds}"))
     if slopes and not cfg.loop.save_vectors:
         raise ConfigError("slopes need the vector streams: loop.save_vectors must be true.")
-    result = _simulate(cfg, seconds, progress=progress, with_predictor=predictor, keep_slopes=slopes)
-    return Run(result.telemetry, result.summary, cfg.wfs.frame_rate_hz, cfg.dm.volts_to_opd_um, cfg,
-               result.system, result.pol_lag_frames)
+    aot = check_aot_name(aot, cfg, out, labels)
+    folder = None
+    if out is not None:  # checked before the run, so a bad folder does not waste it
+        folder = OutputFolder(out, "simulate", overwrite=overwrite, labels=labels)
+        folder.check()
+    result = _simulate(cfg, seconds, progress=progress, with_predictor=predictor, keep_slopes=slopes or aot is not None)
+    run = Run(result.telemetry, result.summary, cfg.wfs.frame_rate_hz, cfg.dm.volts_to_opd_um, cfg,
+              result.system, result.pol_lag_frames)
+    if folder is not None:
+        with folder.writing():
+            run.telemetry.write(folder.root / "telemetry.fits")
+            atomic_write_json(folder.root / "summary.json", run.summary)
+            if aot is not None:
+                run.write_aot(folder.root / aot)
+    return run
+
+
+def check_aot_name(name: str | None, cfg: Config, out, labels: dict) -> str | None:
+    """The AOT file name (``--aot``), checked before anything runs: a plain name ending in
+    ``.fits``, written into the output folder (so its manifest lists it), not one of the folder's
+    other files; the run must keep its vector streams."""
+    if name is None:
+        return None
+    option = labels.get("aot", "aot =")
+    if out is None:
+        raise ConfigError(f"{option} {name!r} needs an output folder to write into.")
+    if Path(name).name != name or name in ("", ".", "..") or not name.lower().endswith(".fits"):
+        raise ConfigError(f"{option} {name!r} is invalid: give a file name ending in .fits, written into the output folder.")
+    if name in ("telemetry.fits", "summary.json", "manifest.json"):
+        raise ConfigError(f"{option} {name!r} is invalid: pwfc simulate writes that file itself.")
+    if not cfg.loop.save_vectors:
+        raise ConfigError(f"{option.rstrip(' =')} needs the vector streams: loop.save_vectors must be true.")
+    return name
 
 
 def observe(cfg: Config, out: str | Path, raw: bool = False,
@@ -261,6 +305,7 @@ def observe(cfg: Config, out: str | Path, raw: bool = False,
 
 def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, resume: bool = False,
                  overrides: list[str] | tuple[str, ...] = (), overwrite: bool = False, scheduler: str | None = None,
+                 _labels: dict | None = None, _bars=None, _warn: Callable[[str], None] | None = None,
                  **settings) -> dict:
     """Run an observing campaign, as ``pwfc run``: every ``[[dataset]]`` (and replica) as a
     Dask task, then ``summary.csv``, each dataset's ``contrast.csv`` and the figures.
@@ -304,9 +349,12 @@ def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, 
 
     campaign = load_campaign(path, overrides, settings)
     for text in distinct_warnings([d.config for d in campaign.datasets]):
-        warnings.warn(text, UserWarning, stacklevel=2)
-    return _run_campaign(campaign, Path(out), workers=workers, scheduler=scheduler, resume=resume,
-                         overwrite=overwrite, labels=API)
+        if _warn is None:
+            warnings.warn(text, UserWarning, stacklevel=2)
+        else:  # pwfc run prints them
+            _warn(text)
+    return _run_campaign(campaign, Path(out), workers=workers, scheduler=scheduler, resume=resume, bars=_bars,
+                         overwrite=overwrite, labels=_labels or API)
 
 
 def predictor_config(config: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (),

@@ -8,7 +8,6 @@ import time
 from pathlib import Path
 
 from .config import distinct_warnings, load_config
-from .io import OutputFolder, atomic_write_json
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,18 +27,15 @@ def progress_bar(total: int, desc: str, position: int = 0, leave: bool = True):
                 dynamic_ncols=True, mininterval=0.5)
 
 
-def output_folder(args, command: str):
-    """The ``--out`` folder of a command (``pwfc_files.folders``), checked before any work, so a
-    folder pwfc may not write into stops it at once and nothing is written."""
-    folder = OutputFolder(args.out, command, overwrite=args.overwrite)
-    folder.check()
-    return folder
+def say_warning(text: str) -> None:
+    """Print one config warning (an allowed setting not fit for science) on stderr."""
+    print(f"pwfc: warning: {text}", file=sys.stderr)
 
 
 def warn(configs) -> None:
-    """Print each distinct warning of the configs (allowed settings not fit for science) on stderr."""
+    """Print each distinct warning of the configs on stderr."""
     for text in distinct_warnings(configs):
-        print(f"pwfc: warning: {text}", file=sys.stderr)
+        say_warning(text)
 
 
 def load_system(args):
@@ -59,26 +55,18 @@ def cmd_validate(args) -> int:
 
 
 def cmd_simulate(args) -> int:
+    from pwfc_files.folders import CLI
+
     from .api import check_simulation, simulate
 
     cfg = load_system(args)
     seconds = cfg.loop.seconds if args.seconds is None else args.seconds
-    check_simulation(cfg, seconds, args.predictor,
+    check_simulation(cfg, seconds, args.predictor,  # before the progress bar shows (simulate checks it too)
                      f"--seconds {seconds}" if args.seconds is not None else f"loop.seconds = {seconds}")
-    aot = check_aot_name(args.aot, cfg)
-    folder = output_folder(args, "simulate")  # before the run, so a bad --out does not waste it
-    n_frames = int(round(seconds * cfg.wfs.frame_rate_hz))
-    with progress_bar(n_frames, "simulate") as bar:
-        result = simulate(cfg, seconds, predictor=args.predictor, progress=bar.update, slopes=aot is not None)
-    out = folder.root
-    with folder.writing():
-        result.telemetry.write(out / "telemetry.fits")
-        atomic_write_json(out / "summary.json", result.summary)
-        if aot is not None:
-            from .aot import write_aot
-
-            write_aot(out / aot, result.telemetry, result.system, cfg, result.summary, result.pol_lag_frames)
-    s = result.summary
+    with progress_bar(int(round(seconds * cfg.wfs.frame_rate_hz)), "simulate") as bar:
+        run = simulate(cfg, args.seconds, predictor=args.predictor, progress=bar.update, out=args.out, aot=args.aot,
+                       overwrite=args.overwrite, _labels=CLI)
+    s, out, aot = run.summary, args.out, args.aot
     print(f"{s['n_frames']} frames ({s['seconds']:g} s) at {s['frames_per_second']:.0f} frames/s; "
           f"median CL_filt {s['cl_filt_nm_median']:.1f} nm, CL_full {s['cl_full_nm_median']:.1f} nm, "
           f"true residual {s['residual_nm_median']:.1f} nm, H Strehl {s['strehl_h_median']:.3f}. "
@@ -92,23 +80,6 @@ def cmd_simulate(args) -> int:
                   f"CL_filt {r['filt_median_ratio']:.3f}, CL_full {r['full_median_ratio']:.3f}, CL_ref "
                   f"{r['ref_median_ratio']:.3f}, true residual {r['residual_median_ratio']:.3f}.")
     return 0
-
-
-def check_aot_name(name: str | None, cfg) -> str | None:
-    """The ``--aot`` file name, checked before anything runs: a plain name ending in ``.fits``,
-    written into ``--out`` (so the output folder's manifest lists it), not one of the folder's
-    other files; the run must keep its vector streams."""
-    from .config import ConfigError
-
-    if name is None:
-        return None
-    if Path(name).name != name or name in ("", ".", "..") or not name.lower().endswith(".fits"):
-        raise ConfigError(f"--aot {name!r} is invalid: give a file name ending in .fits, written into --out.")
-    if name in ("telemetry.fits", "summary.json", "manifest.json"):
-        raise ConfigError(f"--aot {name!r} is invalid: pwfc simulate writes that file itself.")
-    if not cfg.loop.save_vectors:
-        raise ConfigError("--aot needs the vector streams: loop.save_vectors must be true.")
-    return name
 
 
 def cmd_observe(args) -> int:
@@ -180,17 +151,17 @@ class CampaignBars:
 
 
 def cmd_run(args) -> int:
-    from .campaign import run_campaign
-    from .config.campaign import load_campaign
+    from pwfc_files.folders import CLI
 
-    campaign = load_campaign(args.config, args.overrides)
-    warn([d.config for d in campaign.datasets])
+    from pipelines.campaign import headline
+
+    from .api import run_campaign
+
     out = Path(args.out or Path("runs") / Path(args.config).stem)
     t0 = time.perf_counter()
-    manifest = run_campaign(campaign, out, args.workers, args.scheduler, args.resume, CampaignBars,
-                            overwrite=args.overwrite)
+    manifest = run_campaign(args.config, out, args.workers, args.resume, args.overrides, args.overwrite,
+                            args.scheduler, _labels=CLI, _bars=CampaignBars, _warn=say_warning)
     wall = time.perf_counter() - t0
-    from pipelines.campaign import headline
     failed = [n for n, d in manifest["datasets"].items() if d["status"] != "complete"]
     print(f"{len(manifest['datasets']) - len(failed)} of {len(manifest['datasets'])} runs complete in "
           f"{wall:.0f} s. Wrote {out}/summary.csv, the figures and manifest.json.")

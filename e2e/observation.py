@@ -192,6 +192,7 @@ def total_ao_frames(cfg: Config) -> int:
     (sequential), the training until the predictor is on (in whole science frames of AO), each
     half's probe, the dropped and science frames with their burn-ins (the drop frames once in the
     sequential protocol, once per half in the paired one)."""
+    require_observable(cfg)
     sched, obs, pred = FrameSchedule.of(cfg), cfg.observation, cfg.predictor
     settle = settle_frames(cfg)
     need = settle + (training_capacity(pred) if pred.kind == "eof" else pred.training_frames)

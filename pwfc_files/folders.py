@@ -37,8 +37,10 @@ CAMPAIGN_FILES = (MANIFEST, "summary.csv", "pwfc.log", ".work", ".lock")
 #: the stems of the campaign figures, DIR/STEM.png and DIR/STEM.pdf (``pipelines.campaign``)
 CAMPAIGN_FIGURES = ("contrast_curves", "contrast_gains", "rms_histograms", "rms_timeseries", "psd")
 #: the spelling of the options in the sentences: the command line's, or the Python API's
-CLI = {"out": "--out", "overwrite": "--overwrite", "resume": "--resume", "workers": "--workers"}
-API = {"out": "out", "overwrite": "overwrite=True", "resume": "resume=True", "workers": "workers"}
+CLI = {"out": "--out", "overwrite": "--overwrite", "resume": "--resume", "workers": "--workers",
+       "seconds": "--seconds", "aot": "--aot"}
+API = {"out": "out", "overwrite": "overwrite=True", "resume": "resume=True", "workers": "workers",
+       "seconds": "seconds =", "aot": "aot ="}
 
 
 def campaign_names() -> frozenset[str]:

@@ -101,3 +101,37 @@ def test_run_campaign_warns_as_pwfc_run_and_checks_its_folder_first(tmp_path):
     with pytest.warns(UserWarning, match="modulation_steps = 12"), pytest.raises(FolderError):
         e2e.run_campaign(ROOT / "configs" / "quickstart.toml", mine, workers=1, overrides=["wfs.modulation_steps=12"])
     assert mine.read_text() == "not pwfc's"
+
+
+def test_simulate_into_a_folder_writes_what_pwfc_simulate_writes(tmp_path, capsys):
+    """The CLI is a thin wrapper: e2e.simulate(out=..., aot=...) and ``pwfc simulate --out
+    --aot`` write the same files (telemetry bit for bit), listed by the folder's manifest; the
+    API refuses a user folder and a bad AOT name before the run, in its own spelling."""
+    import json
+
+    from astropy.io import fits
+
+    from e2e.cli import main
+    from e2e.errors import FolderError
+
+    cfg = config_from_dict(TINY)
+    e2e.simulate(cfg, seconds=0.1, out=tmp_path / "api", aot="run.fits")
+    config = tmp_path / "tiny.toml"
+    from conftest import to_toml
+    config.write_text(to_toml(TINY))
+    assert main(["simulate", str(config), "--out", str(tmp_path / "cli"), "--seconds", "0.1", "--aot", "run.fits"]) == 0
+    capsys.readouterr()
+    for side in ("api", "cli"):
+        listed = json.loads((tmp_path / side / "manifest.json").read_text())["files"]
+        assert listed == ["manifest.json", "run.fits", "summary.json", "telemetry.fits"]
+    with fits.open(tmp_path / "api" / "telemetry.fits") as a, fits.open(tmp_path / "cli" / "telemetry.fits") as b:
+        for name in ("CL_FILT", "POL", "DM"):
+            np.testing.assert_array_equal(a[name].data, b[name].data)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    with pytest.raises(FolderError):
+        e2e.simulate(cfg, seconds=0.1, out=mine)
+    with pytest.raises(ConfigError, match=r"aot = 'run.npy' is invalid"):
+        e2e.simulate(cfg, seconds=0.1, out=tmp_path / "new", aot="run.npy")
+    assert not (tmp_path / "new").exists() and (mine / "notes.txt").read_text() == "mine"
