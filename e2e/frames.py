@@ -26,6 +26,8 @@ from typing import Callable
 
 import numpy as np
 
+from pipelines.adi import continuous_deg
+
 from . import sky
 from .config import Config
 from .dataset_files import FrameRecord, Half
@@ -173,8 +175,7 @@ class FrameMaker:
         elif half is not None:
             half.exposure.close_frame(camera.static_opd)
         pa, el, az = self.geometry(state.sky_time_s + sched.span_s / 2)
-        if state.last_parang_deg is not None:  # continuous angles through the +-180 deg of a transit near the zenith
-            pa = state.last_parang_deg + (pa - state.last_parang_deg + 180.0) % 360.0 - 180.0
+        pa = float(continuous_deg(pa, state.last_parang_deg)[0])  # through the +-180 deg of a transit near the zenith
         state.last_parang_deg = pa
         if half is not None:
             if acc is not None:

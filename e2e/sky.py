@@ -72,8 +72,10 @@ def parallactic_angles_deg(dec_deg: float, hour_angle_start_h: float, elapsed_s,
                            latitude_deg: float = KECK_LATITUDE_DEG) -> np.ndarray:
     """Parallactic angles (deg) of a sequence at times ``elapsed_s`` (s) after the start, unwrapped
     so they are continuous (a target passing north of the zenith crosses +-180 deg at transit)."""
+    from pipelines.adi import continuous_deg
+
     q = parallactic_angle_deg(dec_deg, hour_angle_h(hour_angle_start_h, elapsed_s), latitude_deg)
-    return np.unwrap(np.atleast_1d(q), period=360.0)
+    return continuous_deg(q)
 
 
 def elevation_azimuth_deg(dec_deg, hour_angle_h, latitude_deg: float = KECK_LATITUDE_DEG):

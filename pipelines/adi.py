@@ -105,14 +105,25 @@ def check_imlib(imlib: str) -> None:
 # parallactic rotation
 
 
-def _unwrapped_deg(angles: np.ndarray) -> np.ndarray:
-    """Angles (deg) made continuous through +-180 deg."""
-    return np.rad2deg(np.unwrap(np.deg2rad(np.asarray(angles, dtype=float))))
+def continuous_deg(angles_deg, previous_deg: float | None = None) -> np.ndarray:
+    """Angles (deg) made continuous: each moved by whole turns to within 180 deg of the one before
+    it (of ``previous_deg`` for the first, if given), so a sequence through the +-180 deg of a
+    transit near the zenith has no jump. Whole turns only: an angle that needs none is returned
+    as it is, to the bit. The one unwrapping of parallactic angles in pwfc (the simulator's
+    frames, its sky, the pipelines' rotation)."""
+    a = np.atleast_1d(np.asarray(angles_deg, dtype=float))
+    out = a.copy()
+    last = previous_deg
+    for i, angle in enumerate(a):
+        if last is not None:
+            out[i] = angle + 360.0 * np.round((last - angle) / 360.0)
+        last = out[i]
+    return out
 
 
 def total_rotation(angles: np.ndarray) -> float:
-    """Total parallactic rotation (deg) of a sequence: max - min of the unwrapped angles."""
-    a = _unwrapped_deg(angles)
+    """Total parallactic rotation (deg) of a sequence: max - min of the continuous angles."""
+    a = continuous_deg(angles)
     return float(a.max() - a.min()) if a.size else 0.0
 
 
@@ -184,7 +195,7 @@ def match_rotation(angles_int: np.ndarray, angles_pred: np.ndarray) -> tuple[sli
     taken just before it). A pair that no two runs of 2 frames or more match is refused.
     """
     a_int, a_pred = np.asarray(angles_int, dtype=float), np.asarray(angles_pred, dtype=float)
-    ext_int, ext_pred = _WindowExtrema(_unwrapped_deg(a_int)), _WindowExtrema(_unwrapped_deg(a_pred))
+    ext_int, ext_pred = _WindowExtrema(continuous_deg(a_int)), _WindowExtrema(continuous_deg(a_pred))
     for n in range(min(a_int.size, a_pred.size), 1, -1):
         r_int, r_pred = ext_int.rotations(n), ext_pred.rotations(n)
         if not _any_match(r_int, r_pred):  # a sorted search: O(N log N) per n, not O(N^2)

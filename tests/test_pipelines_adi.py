@@ -153,10 +153,10 @@ def test_fast_frame_rotation_is_vip_s_frame_rotation():
 def _brute_force_match(a_int, a_pred):
     """match_rotation as first written (every pair of runs of every length compared: O(N^3)),
     the reference of the sorted search."""
-    from pipelines.adi import ROTATION_TOLERANCE, _unwrapped_deg
+    from pipelines.adi import ROTATION_TOLERANCE, continuous_deg
 
     def rotations(a, n):
-        w = np.lib.stride_tricks.sliding_window_view(_unwrapped_deg(a), n)
+        w = np.lib.stride_tricks.sliding_window_view(continuous_deg(a), n)
         return w.max(axis=1) - w.min(axis=1)
 
     for n in range(min(a_int.size, a_pred.size), 1, -1):
@@ -195,3 +195,22 @@ def test_rotation_matching_is_the_brute_force_search():
                 adi.match_rotation(a, b)
         else:
             assert adi.match_rotation(a, b) == ref
+
+
+def test_one_unwrapping_adds_whole_turns_only():
+    """continuous_deg, the one unwrapping of parallactic angles: through a transit's +-180 deg it
+    agrees with numpy's unwrap, it moves each angle by whole turns only (an angle that needs none
+    is returned to the bit), and it continues a sequence from the last angle of its first part."""
+    from pipelines.adi import continuous_deg
+
+    rng = np.random.default_rng(3)
+    true = np.cumsum(rng.uniform(-40.0, 40.0, 200)) + 0.1 * rng.standard_normal(200)
+    wrapped = (true + 180.0) % 360.0 - 180.0
+    out = continuous_deg(wrapped)
+    np.testing.assert_allclose(out, np.unwrap(wrapped, period=360.0), atol=1e-9)
+    np.testing.assert_allclose(out - out[0], true - true[0], atol=1e-9)
+    turns = (out - wrapped) / 360.0
+    np.testing.assert_array_equal(turns, np.round(turns))
+    smooth = np.linspace(-170.0, 170.0, 50) + 1e-13
+    assert np.array_equal(continuous_deg(smooth), smooth)  # to the bit
+    np.testing.assert_array_equal(np.concatenate([continuous_deg(wrapped[:80]), continuous_deg(wrapped[80:], out[79])]), out)
