@@ -29,7 +29,6 @@ import numpy as np
 from . import dataset_files
 from .config import Config, ConfigError, require_observable
 from .control.predictive import make_controller, training_capacity
-from .dataset_files import Half
 from .dataset_summary import dataset_summary
 from .frames import FrameMaker, SkyState
 from .frozen_share import NOT_MEASURED, PolRecorder, measured_frozen_share
