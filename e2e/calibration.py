@@ -302,8 +302,11 @@ def calibrate(wfs: PyramidWFS, dm: DeformableMirror, pupil_grid: hcipy.Grid, dia
             return cal
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # e.g. a truncated file
             log.warning("unreadable calibration cache %s; recalibrating", path)
-    cal = _measure(wfs, dm, pupil_grid, diameter_m, cfg, key,
-                   wfs.amplitude.ravel() ** 2 if aperture is None else aperture)
+    from .threads import single_threaded_blas
+
+    with single_threaded_blas():  # the KL modes' eigenvectors (their signs) and the IM's rounding otherwise follow the threads
+        cal = _measure(wfs, dm, pupil_grid, diameter_m, cfg, key,
+                       wfs.amplitude.ravel() ** 2 if aperture is None else aperture)
     if cfg.cache:
         extra = {} if cal.mode_variance is None else {"mode_variance": cal.mode_variance}
         try:

@@ -89,11 +89,10 @@ class Observation:
     def run(self) -> dict:
         halves = {}
         try:
-            with single_threaded_blas():
-                if self.cfg.observation.protocol == "paired":
-                    self._run_paired(halves)
-                else:
-                    self._run_sequential(halves)
+            if self.cfg.observation.protocol == "paired":
+                self._run_paired(halves)
+            else:
+                self._run_sequential(halves)
         except BaseException:
             for half in halves.values():
                 if half.cube.tmp.exists():
@@ -182,8 +181,11 @@ class Observation:
 
 
 def observe(cfg: Config, out_dir: str | Path, progress: Callable[[int], None] | None = None) -> dict:
-    """Run one dataset into ``out_dir`` (see the module docstring); returns the summary."""
-    return Observation(cfg, Path(out_dir), progress).run()
+    """Run one dataset into ``out_dir`` (see the module docstring); returns the summary. BLAS runs
+    on one thread throughout, so the numbers do not depend on the machine's thread settings
+    (:mod:`e2e.threads`)."""
+    with single_threaded_blas():
+        return Observation(cfg, Path(out_dir), progress).run()
 
 
 def total_ao_frames(cfg: Config) -> int:

@@ -122,6 +122,11 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
     trains on its POL telemetry, then ``[predictor]`` takes over with its own CM, the paper's
     protocol on sky. The summary then reports both parts and their ratios. ``keep_slopes`` also
     keeps the WFS slopes of each saved frame (``telemetry.vectors["SLOPES"]``, for an AOT file)."""
+    with single_threaded_blas():  # the numbers whatever the machine's thread settings (e2e.threads)
+        return _simulate(cfg, seconds, progress, with_predictor, keep_slopes)
+
+
+def _simulate(cfg: Config, seconds: float | None, progress, with_predictor: bool, keep_slopes: bool) -> SimulationResult:
     seconds = cfg.loop.seconds if seconds is None else seconds
     n_frames = max(int(round(seconds * cfg.wfs.frame_rate_hz)), 1)
     if with_predictor:
@@ -147,9 +152,8 @@ def simulate(cfg: Config, seconds: float | None = None, progress: Callable[[int]
     recorder = PolRecorder(system.dm.num_actuators)  # the frozen share, measured back (e2e.frozen_share)
     loop.listen(recorder)
     t1 = time.perf_counter()
-    with single_threaded_blas():
-        loop.run(n_frames, telemetry, on_frame=(lambda lp: lp.swap_when_trained(*swap)) if swap else None,
-                 progress=progress)
+    loop.run(n_frames, telemetry, on_frame=(lambda lp: lp.swap_when_trained(*swap)) if swap else None,
+             progress=progress)
     t2 = time.perf_counter()
     on = telemetry.scalars["predictor_on"].astype(bool)
     summary = {

@@ -2,6 +2,8 @@
 frequency, every controlled mode at its loop gain), the Zernike basis of earlier versions,
 reconstruction, Fourier modal gains, mode filter, cache; and the reference system's Strehl on a
 bright star."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -240,3 +242,27 @@ def test_the_calibration_and_the_system_cannot_be_changed_in_place_and_a_referen
     assert np.array_equal(shifted.s_ref, s.wfs.measure(reference.reshape(n, n)))
     assert np.array_equal(s.s_ref, s.calibration.s_ref)  # the original keeps its flat reference
     assert np.abs(shifted.s_ref - s.s_ref).max() > 1e-3 * np.abs(s.calibration.im[:, 3]).max()
+
+
+def test_the_calibration_and_a_run_do_not_depend_on_the_blas_threads(tmp_path):
+    """The same config gives the same calibration and the same telemetry, bit for bit, under 1
+    and 3 BLAS threads (each in its own process, no cache): the simulation runs BLAS on one
+    thread throughout (before, the tiny system's KL modes came out with other signs under 2)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np; sys.path.insert(0, 'tests'); from conftest import tiny_dict;"
+            "from e2e.config import config_from_dict; from e2e.simulation import simulate;"
+            "cfg = config_from_dict(tiny_dict(calibration={'cache': False}, loop={'seconds': 0.05}));"
+            "r = simulate(cfg); np.savez(sys.argv[1], im=r.system.calibration.im, m2c=r.system.calibration.m2c,"
+            " dm=r.telemetry.vectors['DM'])")
+    root = Path(__file__).resolve().parents[1]
+    for threads in ("1", "3"):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads}
+        proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / f"t{threads}.npz")], cwd=root, env=env,
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    with np.load(tmp_path / "t1.npz") as one, np.load(tmp_path / "t3.npz") as three:
+        for key in ("m2c", "im", "dm"):
+            np.testing.assert_array_equal(one[key], three[key], err_msg=key)
