@@ -4,10 +4,11 @@
 
 Every FITS file's arrays are compared as bytes and its header cards by value (the cards that
 record when or how fast a run went, ``DATE*`` and any with ``TIME`` or ``WALL`` in the key,
-excepted), every JSON file by value with keys that hold wall-clock times excepted, every other
-text file (CSV, TOML) line for line, and every other file (PNG figures) as bytes. Prints one
-line per file that differs and exits 1 if any does, 0 if every file is identical and both folders
-hold the same files.
+excepted), every JSON file by value with keys that hold wall-clock times excepted and the two
+folders' own paths read as one, every other text file (CSV, TOML) line for line, and every other
+file (PNG figures) as bytes; logs and PDFs (which carry the time they were written; each PDF has
+a PNG twin) are listed, not compared. Prints one line per file that differs and exits 1 if any
+does, 0 if every file is identical and both folders hold the same files.
 """
 from __future__ import annotations
 
@@ -19,8 +20,9 @@ import numpy as np
 from astropy.io import fits
 
 #: JSON keys and FITS cards that record wall-clock time, not a result
-CLOCK_WORDS = ("wall", "elapsed", "timing", "created", "date", "fit_seconds")
+CLOCK_WORDS = ("wall", "elapsed", "timing", "created", "date", "fit_seconds", "stages_s")
 TEXT_SUFFIXES = {".csv", ".toml", ".txt", ".md"}
+NOT_COMPARED = {".log", ".pdf"}
 
 
 def _is_clock(key: str) -> bool:
@@ -68,13 +70,17 @@ def _fits_diff(a: Path, b: Path) -> list[str]:
         return out
 
 
-def file_diff(a: Path, b: Path) -> list[str]:
-    """The differences between two files of the same name (an empty list when identical)."""
+def file_diff(a: Path, b: Path, roots: tuple[str, str] = ("", "")) -> list[str]:
+    """The differences between two files of the same name (an empty list when identical);
+    ``roots``, the two folders, are read as one in JSON strings."""
     suffix = a.suffix.lower()
     if suffix in (".fits", ".fit"):
         return _fits_diff(a, b)
     if suffix == ".json":
-        return _json_diff(json.loads(a.read_text()), json.loads(b.read_text()))
+        text_a, text_b = a.read_text(), b.read_text()
+        if roots[0] and roots[1]:
+            text_a, text_b = text_a.replace(roots[0], "<DIR>"), text_b.replace(roots[1], "<DIR>")
+        return _json_diff(json.loads(text_a), json.loads(text_b))
     if suffix in TEXT_SUFFIXES:
         return [] if a.read_text() == b.read_text() else ["text differs"]
     return [] if a.read_bytes() == b.read_bytes() else ["bytes differ"]
@@ -86,8 +92,10 @@ def folder_diff(before: Path, after: Path) -> list[str]:
     names_b = {p.relative_to(after) for p in after.rglob("*") if p.is_file()}
     out = [f"{n}: only in {before}" for n in sorted(names_a - names_b)]
     out += [f"{n}: only in {after}" for n in sorted(names_b - names_a)]
+    roots = (str(before.resolve()), str(after.resolve()))
     for name in sorted(names_a & names_b):
-        out += [f"{name}: {d}" for d in file_diff(before / name, after / name)]
+        if name.suffix.lower() not in NOT_COMPARED:
+            out += [f"{name}: {d}" for d in file_diff(before / name, after / name, roots)]
     return out
 
 
@@ -99,8 +107,10 @@ def main(argv: list[str]) -> int:
     diffs = folder_diff(before, after)
     for line in diffs:
         print(line)
-    n = sum(1 for p in before.rglob("*") if p.is_file())
-    print(f"{n} files compared: {'identical' if not diffs else f'{len(diffs)} difference(s)'}")
+    files = [p for p in before.rglob("*") if p.is_file()]
+    skipped = sum(1 for p in files if p.suffix.lower() in NOT_COMPARED)
+    print(f"{len(files) - skipped} files compared ({skipped} logs and PDFs not): "
+          f"{'identical' if not diffs else f'{len(diffs)} difference(s)'}")
     return 1 if diffs else 0
 
 
