@@ -31,7 +31,8 @@ class Config(Section):
     """A whole system: the Keck II AO loop, NIRC2 and the target.
 
     ``[controller]`` is the controller of ``pwfc simulate`` and the integrator half of ``pwfc
-    observe``; ``[predictor]`` (the same keys) is the controller swapped in after it. The target
+    observe``; ``[predictor]`` (EOF or RLMMSE) is the controller swapped in after it. Each takes
+    the keys of its ``kind`` only (:data:`CONTROLLER_KINDS`). The target
     is the guide star: ``target.mag_h`` and ``wfs.guide_star_mag_h`` are one number.
     """
 
