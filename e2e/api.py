@@ -347,6 +347,9 @@ def run_campaign(path: str | Path, out: str | Path, workers: int | None = None, 
 
     from .config import distinct_warnings
 
+    from .campaign import check_workers
+
+    check_workers(workers, _labels or API)  # an option is checked before the config is read
     campaign = load_campaign(path, overrides, settings)
     for text in distinct_warnings([d.config for d in campaign.datasets]):
         if _warn is None:

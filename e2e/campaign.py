@@ -278,10 +278,18 @@ def load_manifest(folder: CampaignFolder) -> dict:
 def connect_scheduler(scheduler: str):
     """A Dask client of an existing scheduler at ``scheduler``; a malformed or unreachable address
     is one sentence (UserError)."""
+    import socket
+
     from distributed import Client
+    from distributed.comm import parse_address, parse_host_port
 
     try:
+        protocol, location = parse_address(scheduler)
+        if protocol in ("tcp", "tls"):  # a host no name server knows is refused at once, not after the timeout
+            socket.getaddrinfo(*parse_host_port(location))
         return Client(scheduler, timeout=30)
+    except socket.gaierror:
+        raise UserError(f"cannot reach the Dask scheduler {scheduler!r}: its host is not known.") from None
     except (OSError, TimeoutError, ValueError, TypeError) as exc:
         raise UserError(f"cannot reach the Dask scheduler {scheduler!r}: {exc}") from None
 
