@@ -78,6 +78,34 @@ def tiny_observation(**extra):
     return config_from_dict(tiny_dict(**sections))
 
 
+#: the AO frames each session dataset reported to its progress callback, by fixture name
+PROGRESS_FRAMES: dict[str, int] = {}
+
+
+def _observed(tmp_path_factory, name: str, **extra):
+    """A tiny observation (:func:`tiny_observation` with ``extra``) observed once per session:
+    ``(folder, summary)``, the AO frames it reported in :data:`PROGRESS_FRAMES`. Read only: a
+    test that writes into a dataset observes its own."""
+    from e2e.observation import observe
+
+    out, calls = tmp_path_factory.mktemp(name), []
+    summary = observe(tiny_observation(**extra), out, progress=calls.append)
+    PROGRESS_FRAMES[name] = sum(calls)
+    return out, summary
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """The tiny sequential dataset, observed once for every test that reads it."""
+    return _observed(tmp_path_factory, "tiny_sequential")
+
+
+@pytest.fixture(scope="session")
+def tiny_paired_dataset(tmp_path_factory):
+    """The tiny paired dataset, observed once for every test that reads it."""
+    return _observed(tmp_path_factory, "tiny_paired", observation={"protocol": "paired"})
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _private_cache(tmp_path_factory):
     mp = pytest.MonkeyPatch()

@@ -14,10 +14,8 @@ NIRC2_KEYS = ("TARGNAME", "FILTER", "CAMNAME", "ITIME", "COADDS", "PARANG", "ROT
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("obs")
-    summary = observe(tiny_observation(), out)
-    return out, summary
+def dataset(tiny_dataset):
+    return tiny_dataset
 
 
 def test_dataset_files_follow_the_format(dataset):
@@ -226,9 +224,8 @@ def test_a_fork_holds_every_random_state_of_the_exposure_frames(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def paired(tmp_path_factory):
-    out = tmp_path_factory.mktemp("paired")
-    return out, observe(tiny_observation(observation={"protocol": "paired"}), out)
+def paired(tiny_paired_dataset):
+    return tiny_paired_dataset
 
 
 def test_paired_halves_see_the_same_sky(paired):
@@ -339,13 +336,20 @@ def test_an_observation_passes_the_ncpa_reference_to_its_loop_in_a_new_system(tm
 
 @pytest.mark.parametrize("protocol, statistics", [("paired", "exposure"), ("sequential", "exposure"),
                                                   ("sequential", "segments")])
-def test_the_progress_total_is_every_ao_frame_the_dataset_runs(tmp_path, protocol, statistics):
+def test_the_progress_total_is_every_ao_frame_the_dataset_runs(tmp_path, protocol, statistics, tiny_dataset,
+                                                               tiny_paired_dataset):
     """One total for ``pwfc observe`` and ``pwfc run`` (``total_ao_frames``): the AO frames a
     dataset runs, counted by its progress calls (training, probes, drop frames once per half in
-    the paired protocol and once in the sequential one, burn-ins)."""
+    the paired protocol and once in the sequential one, burn-ins). The session's datasets are the
+    first two cases (exposure frames, the default)."""
+    from conftest import PROGRESS_FRAMES
     from e2e.observation import total_ao_frames
 
     cfg = tiny_observation(observation={"protocol": protocol}, science={"frame_statistics": statistics})
-    calls = []
-    observe(cfg, tmp_path, progress=calls.append)
-    assert sum(calls) == total_ao_frames(cfg)
+    if statistics == "exposure":
+        counted = PROGRESS_FRAMES["tiny_paired" if protocol == "paired" else "tiny_sequential"]
+    else:
+        calls = []
+        observe(cfg, tmp_path, progress=calls.append)
+        counted = sum(calls)
+    assert counted == total_ao_frames(cfg)

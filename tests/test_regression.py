@@ -82,8 +82,9 @@ def tiny_datasets(root: Path) -> dict[str, np.ndarray]:
 
 
 @pytest.fixture(scope="module")
-def numbers(tmp_path_factory):
-    return tiny_datasets(tmp_path_factory.mktemp("regression"))
+def numbers(tiny_dataset, tiny_paired_dataset):
+    """The session's tiny datasets (conftest), as :func:`dataset_numbers`."""
+    return {**dataset_numbers(tiny_dataset[0], "sequential"), **dataset_numbers(tiny_paired_dataset[0], "paired")}
 
 
 @pytest.mark.parametrize("protocol", PROTOCOLS)
