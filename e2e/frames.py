@@ -162,13 +162,11 @@ class FrameMaker:
         sched, camera = self.schedule, state.camera
         angles = [self.geometry(t)[0] for t in sched.snapshot_times_s(state.sky_time_s)]
         acc = None if self.exposure else camera.new_accumulator()
-        fs = sched.frame_rate_hz
         if state.ao_origin_k is None:
-            state.ao_origin_k = state.loop.k - int(round(state.sky_time_s * fs))
+            state.ao_origin_k = sched.origin_k(state.loop.k, state.sky_time_s)
         per = sched.snapshots_per_segment
         for i in range(sched.n_segments):
-            start_s = sched.segment_start_s(state.sky_time_s, i)
-            self.catch_up(state, state.ao_origin_k + int(round(start_s * fs)))
+            self.catch_up(state, sched.segment_k(state.ao_origin_k, state.sky_time_s, i))
             self.segment(state, acc, angles[i * per:(i + 1) * per], half, first=i == 0)
         if acc is not None:
             frame = acc.frame(state.detector_rng)

@@ -112,6 +112,14 @@ class FrameSchedule:
         return frame_start_s + (segment + 0.5) * self.span_s / self.n_segments \
             - self.frames_per_segment / (2 * self.frame_rate_hz)
 
+    def origin_k(self, k: int, sky_time_s: float) -> int:
+        """The AO frame of sky time 0, when AO frame ``k`` stands at ``sky_time_s``."""
+        return k - int(round(sky_time_s * self.frame_rate_hz))
+
+    def segment_k(self, origin_k: int, frame_start_s: float, segment: int) -> int:
+        """The AO frame that starts segment ``segment`` of the frame that starts at ``frame_start_s``."""
+        return origin_k + int(round(self.segment_start_s(frame_start_s, segment) * self.frame_rate_hz))
+
     def frames_run(self, k: int, sky_time_s: float, origin_k: int | None, frames: int) -> tuple[int, int, float, int]:
         """The AO clock through ``frames`` science frames from AO frame ``k`` and sky time
         ``sky_time_s`` (``origin_k`` the AO frame of sky time 0, None before the first frame):
@@ -120,10 +128,10 @@ class FrameSchedule:
         :class:`e2e.frames.FrameMaker` moves them)."""
         run = 0
         if origin_k is None:
-            origin_k = k - int(round(sky_time_s * self.frame_rate_hz))
+            origin_k = self.origin_k(k, sky_time_s)
         for _ in range(frames):
             for i in range(self.n_segments):
-                target = origin_k + int(round(self.segment_start_s(sky_time_s, i) * self.frame_rate_hz))
+                target = self.segment_k(origin_k, sky_time_s, i)
                 if target > k:
                     run += min(target - k, self.burn_in_frames)
                     k = target
