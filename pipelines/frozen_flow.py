@@ -155,31 +155,39 @@ def score_half_widths(vx: np.ndarray, vy: np.ndarray, f_step: float, width_m: fl
     return np.maximum(PEAK_HALF_WIDTH, np.rint(SCORE_SPREAD * np.hypot(vx, vy) / width_m / f_step)).astype(int)
 
 
-def _scores(fraction: np.ndarray, f_step: float, kx: np.ndarray, ky: np.ndarray, vx: np.ndarray, vy: np.ndarray,
-            half_widths: np.ndarray) -> np.ndarray:
-    """Score of each candidate velocity (vx[i], vy[i]): the excess as a fraction of each mode's
-    power, ``fraction`` (bins, modes), summed over the candidate's half-width about -k.v in the
-    modes whose window does not reach its mirror image."""
-    n_bins = fraction.shape[0]
-    out = np.empty(len(vx))
-    modes = np.arange(len(kx))
-    for half in np.unique(half_widths):
-        windowed = _circular_sum(fraction, int(half))
-        candidates = np.nonzero(half_widths == half)[0]
-        for start in range(0, len(candidates), 512):
-            sl = candidates[start:start + 512]
-            nearest = np.rint(-(np.outer(vx[sl], kx) + np.outer(vy[sl], ky)) / f_step).astype(int)
-            resolved = np.abs(nearest) > half
-            out[sl] = np.sum(np.where(resolved, windowed[nearest % n_bins, modes], 0.0), axis=1)
-    return out
+class ScorePlan:
+    """The score of each candidate velocity (vx[i], vy[i]) on any ``fraction`` (bins, modes): the
+    excess as a fraction of each mode's power, summed over the candidate's half-width about
+    -k.v in the modes whose window does not reach its mirror image. Where each candidate's bins
+    lie is worked out once, for the null copies and every search of a telemetry set alike."""
+
+    def __init__(self, n_bins: int, f_step: float, kx: np.ndarray, ky: np.ndarray, vx: np.ndarray,
+                 vy: np.ndarray, half_widths: np.ndarray):
+        self.n_candidates = len(vx)
+        n_modes = len(kx)
+        zero = n_bins * n_modes  # an appended zero: the window of a mode not resolved from 0 Hz
+        self.groups = []  # (half-width, its candidates, flat index of each (candidate, mode)'s window)
+        for half in np.unique(half_widths):
+            candidates = np.nonzero(half_widths == half)[0]
+            nearest = np.rint(-(np.outer(vx[candidates], kx) + np.outer(vy[candidates], ky)) / f_step).astype(int)
+            flat = (nearest % n_bins) * n_modes + np.arange(n_modes)
+            flat[np.abs(nearest) <= half] = zero
+            self.groups.append((int(half), candidates, flat.astype(np.intp)))
+
+    def __call__(self, fraction: np.ndarray) -> np.ndarray:
+        out = np.empty(self.n_candidates)
+        for half, candidates, flat in self.groups:
+            windowed = np.append(_circular_sum(fraction, half).ravel(), 0.0)
+            out[candidates] = windowed[flat].sum(axis=1)
+        return out
 
 
-def _null_scores(segments_excess: np.ndarray, mode_power: np.ndarray, f_step: float, kx, ky, vx, vy,
-                 half_widths: np.ndarray, rng: np.random.Generator) -> tuple[float, np.ndarray]:
+def _null_scores(segments_excess: np.ndarray, mode_power: np.ndarray, plan: ScorePlan, half_widths: np.ndarray,
+                 rng: np.random.Generator) -> tuple[float, np.ndarray]:
     """(threshold, noise scale of each candidate's score): ``NULL_DRAWS`` copies of the excess,
-    each segment's sign flipped at random (half of them), scored at every candidate; the scale is
-    the copies' sd at each half-width, the threshold the highest score in those units that a copy
-    reaches, scaled for the segments' overlap (``OVERLAP_CORRELATION``)."""
+    each segment's sign flipped at random (half of them), scored at every candidate of ``plan``;
+    the scale is the copies' sd at each half-width, the threshold the highest score in those
+    units that a copy reaches, scaled for the segments' overlap (``OVERLAP_CORRELATION``)."""
     n_seg = segments_excess.shape[0]
     draws = []
     for _ in range(NULL_DRAWS):
@@ -187,9 +195,9 @@ def _null_scores(segments_excess: np.ndarray, mode_power: np.ndarray, f_step: fl
         if n_seg % 2:
             signs[rng.integers(n_seg)] = 0.0  # an odd count: one segment left out, the rest balanced
         flipped = np.tensordot(signs, segments_excess, axes=1) / n_seg
-        draws.append(_scores(flipped / mode_power, f_step, kx, ky, vx, vy, half_widths))
+        draws.append(plan(flipped / mode_power))
     draws = np.array(draws)
-    scale = np.empty(len(vx))
+    scale = np.empty(len(half_widths))
     for half in np.unique(half_widths):
         scale[half_widths == half] = np.std(draws[:, half_widths == half])
     best = float(np.max(draws / scale))
@@ -215,19 +223,19 @@ def find_frozen_flow(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across:
     vx, vy = vx[within], vy[within]
     n_bins, width_m = psd.shape[0], actuators_across * pitch_m
     half_widths = score_half_widths(vx, vy, f_step, width_m)
-    threshold, scale = _null_scores(segments_excess, mode_power, f_step, kx, ky, vx, vy, half_widths,
-                                    np.random.default_rng(seed))
+    plan = ScorePlan(n_bins, f_step, kx, ky, vx, vy, half_widths)
+    threshold, scale = _null_scores(segments_excess, mode_power, plan, half_widths, np.random.default_rng(seed))
     mirror = (-np.arange(n_bins)) % n_bins
     layers = []
     for _ in range(max_layers):
         fraction = excess / mode_power  # each mode weighs alike
-        scores = _scores(fraction, f_step, kx, ky, vx, vy, half_widths) / scale
+        scores = plan(fraction) / scale
         best = int(np.argmax(scores))
         if not scores[best] > threshold:
             break
         fine = np.arange(-speed_step_mps, speed_step_mps * 1.01, speed_step_mps / 4)  # refine about it
         fx, fy = (a.ravel() + b for a, b in zip(np.meshgrid(fine, fine), (vx[best], vy[best])))
-        fine_scores = _scores(fraction, f_step, kx, ky, fx, fy, np.full(len(fx), half_widths[best]))
+        fine_scores = ScorePlan(n_bins, f_step, kx, ky, fx, fy, np.full(len(fx), half_widths[best]))(fraction)
         v = np.array([fx[np.argmax(fine_scores)], fy[np.argmax(fine_scores)]])
         power = clear_peaks(excess, mirror, *peak_window(v, kx, ky, f_step, width_m))
         layers.append({"vx_mps": float(v[0]), "vy_mps": float(v[1]), "speed_mps": float(np.hypot(*v)),

@@ -1,6 +1,9 @@
 """Frozen flow found in telemetry (pipelines.frozen_flow) on POL-like series of a known sky: the
 simulated atmosphere sampled at the actuators (21 x 21, 0.56 m, 349 inside the circle), 10 s at
-1 kHz, 2048-frame segments."""
+1 kHz, 2048-frame segments. Each sky is drawn, and searched, once per session (several tests, and
+test_layer_model, read the same)."""
+import functools
+
 import numpy as np
 import pytest
 
@@ -20,13 +23,28 @@ def actuators() -> tuple[np.ndarray, np.ndarray]:
 
 
 def sampled_sky(cfg: AtmosphereConfig, seconds: float = 10.0, seed: int = 1) -> np.ndarray:
+    """The sky of ``cfg`` at the actuators inside the circle, (frames, 349), m; read only."""
+    return _sky(cfg.model_dump_json(), seconds, seed)
+
+
+@functools.cache
+def _sky(cfg_json: str, seconds: float, seed: int) -> np.ndarray:
     inside, _ = actuators()
-    atm = Atmosphere(cfg, N, N * PITCH, np.random.default_rng(seed), control_limit_per_m=0.5 / PITCH)
-    return np.array([atm.opd_m((k + 0.5) / RATE)[inside] for k in range(int(seconds * RATE))])
+    atm = Atmosphere(AtmosphereConfig.model_validate_json(cfg_json), N, N * PITCH, np.random.default_rng(seed),
+                     control_limit_per_m=0.5 / PITCH)
+    sky = np.array([atm.opd_m((k + 0.5) / RATE)[inside] for k in range(int(seconds * RATE))])
+    sky.flags.writeable = False
+    return sky
 
 
-def found(cfg: AtmosphereConfig, **kw):
-    return find_frozen_flow(sampled_sky(cfg), actuators()[1], N, PITCH, RATE, **kw)
+def found(cfg: AtmosphereConfig):
+    """The frozen flow found in the 10 s of ``cfg``'s sky (searched once)."""
+    return _found(cfg.model_dump_json())
+
+
+@functools.cache
+def _found(cfg_json: str):
+    return find_frozen_flow(_sky(cfg_json, 10.0, 1), actuators()[1], N, PITCH, RATE)
 
 
 ONE_LAYER = AtmosphereConfig(profile="single", wind_speed_mps=20.0, wind_direction_deg=30.0, frozen_fraction=1.0)
@@ -53,10 +71,10 @@ def test_narrow_peak_counting_leaves_false_layers_along_the_wind(monkeypatch):
     """The reason for APERTURE_SPREAD: counted and cleared over 1.0 / width, the tails of the
     partly frozen layer's peaks are found again as layers along the same wind (measured: two more,
     19.5 m/s at 26 deg and 20.6 m/s at 39 deg, 0.02 of the power each); at 2.5 they are not."""
-    sky = sampled_sky(ONE_LAYER.model_copy(update={"frozen_fraction": 0.3, "evolution": "slow"}))
-    assert len(find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers) == 1
+    partly = ONE_LAYER.model_copy(update={"frozen_fraction": 0.3, "evolution": "slow"})
+    assert len(found(partly).layers) == 1
     monkeypatch.setattr(frozen_flow, "APERTURE_SPREAD", 1.0)
-    assert len(find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers) > 1
+    assert len(find_frozen_flow(sampled_sky(partly), actuators()[1], N, PITCH, RATE).layers) > 1
 
 
 def test_the_threshold_allows_for_the_overlap_of_segments(monkeypatch):
@@ -72,8 +90,9 @@ def test_the_threshold_allows_for_the_overlap_of_segments(monkeypatch):
     grid = np.arange(-80.0, 80.5, 1.0)
     vx, vy = (a.ravel() for a in np.meshgrid(grid, grid))
     half = frozen_flow.score_half_widths(vx, vy, f_step, N * PITCH)
-    _, scale = frozen_flow._null_scores(excess, power, f_step, kx, ky, vx, vy, half, np.random.default_rng(0))
-    spread = np.std(frozen_flow._scores(excess.mean(axis=0) / power, f_step, kx, ky, vx, vy, half) / scale)
+    plan = frozen_flow.ScorePlan(2048, f_step, kx, ky, vx, vy, half)
+    _, scale = frozen_flow._null_scores(excess, power, plan, half, np.random.default_rng(0))
+    spread = np.std(plan(excess.mean(axis=0) / power) / scale)
     assert 1.05 < spread < 1.35
     assert find_frozen_flow(sky, actuators()[1], N, PITCH, RATE).layers == []
     monkeypatch.setattr(frozen_flow, "OVERLAP_CORRELATION", 0.0)
@@ -100,8 +119,7 @@ def test_local_background_cannot_see_frozen_flow_under_slow_evolution(monkeypatc
     """The reason for the mirror background: a local one (the mean of the bins 4-12 either side)
     holds the 0-Hz power of the slow evolution in every mode whose peak lies within 12 bins of
     0 Hz, and the slow sky's layers no longer stand out (measured: share 0.03 against 0.17)."""
-    sky = sampled_sky(SLOW_SKY)
-    mirror = find_frozen_flow(sky, actuators()[1], N, PITCH, RATE)
+    sky, mirror = sampled_sky(SLOW_SKY), found(SLOW_SKY)
 
     def local_excess(psd):  # (segments, bins, modes) or (bins, modes)
         if psd.ndim == 3:
@@ -142,6 +160,26 @@ def test_the_slow_sky_shows_its_strongest_layers():
     result = found(SLOW_SKY)
     assert strongest_layers_found(result), result.layers
     assert 0.1 < result.share < 0.3
+
+
+def test_a_candidates_score_is_its_windows_sum():
+    """ScorePlan against the score's definition, candidate by candidate: the fraction summed over
+    the bins within the half-width of -k.v (periodic), in the modes whose -k.v lies beyond it."""
+    rng = np.random.default_rng(3)
+    n_bins, f_step = 64, 0.5
+    fraction, kx, ky = rng.normal(size=(n_bins, 12)), rng.normal(0, 0.5, 12), rng.normal(0, 0.5, 12)
+    vx, vy, half = rng.uniform(-20, 20, 40), rng.uniform(-20, 20, 40), rng.integers(1, 6, 40)
+    expected, unresolved = np.zeros(40), 0
+    for i in range(40):
+        for m in range(12):
+            centre = int(np.rint(-(vx[i] * kx[m] + vy[i] * ky[m]) / f_step))
+            if abs(centre) > half[i]:
+                expected[i] += sum(fraction[(centre + j) % n_bins, m] for j in range(-half[i], half[i] + 1))
+            else:
+                unresolved += 1
+    assert 0 < unresolved < 40 * 12
+    np.testing.assert_allclose(frozen_flow.ScorePlan(n_bins, f_step, kx, ky, vx, vy, half)(fraction), expected,
+                               rtol=1e-12, atol=1e-12)
 
 
 def test_bad_telemetry_is_one_sentence():

@@ -17,7 +17,7 @@ from e2e.config import AtmosphereConfig
 from pipelines import frozen_flow
 from pipelines import layer_model as lm
 from pipelines.frozen_flow import find_frozen_flow
-from test_frozen_flow import N, ONE_LAYER, PITCH, RATE, actuators, sampled_sky
+from test_frozen_flow import N, ONE_LAYER, PITCH, RATE, actuators, found, sampled_sky
 
 IJ = actuators()[1]
 KAON_FROZEN = AtmosphereConfig(wind_speed_scale=2.0, frozen_fraction=1.0)
@@ -32,6 +32,14 @@ def model():
 def kaon_frozen():
     sky = sampled_sky(KAON_FROZEN, 12.0)
     return sky, find_frozen_flow(sky, IJ, N, PITCH, RATE)
+
+
+@pytest.fixture(scope="module")
+def refined(kaon_frozen, model):
+    """The winds found in the frozen KAON sky, refined against the model."""
+    sky, found = kaon_frozen
+    first = [(x["vx_mps"], x["vy_mps"]) for x in found.layers]
+    return lm.refine_winds(model, correlations(sky, "REFINE_LAGS_S"), lags("REFINE_LAGS_S") / RATE, first)
 
 
 def lags(name: str) -> np.ndarray:
@@ -57,10 +65,9 @@ def test_one_frozen_layers_counted_power_is_the_models(model):
     peaks (the rest in the modes whose peak is not resolved from 0 Hz, and beyond the counted
     window); the model, with no number fitted, predicts 0.843 (within 2 %). Without the taper's
     mixing (each mode's power all at its own -k_m.v) it would predict 0.886, 4.5 % too many."""
-    found = find_frozen_flow(sampled_sky(ONE_LAYER), IJ, N, PITCH, RATE)
-    v = (found.layers[0]["vx_mps"], found.layers[0]["vy_mps"])
-    predicted = lm.counted_matrix(model, [v], RATE / 2048, 2048, N * PITCH)[0, 0]
-    assert predicted == pytest.approx(found.layers[0]["power_fraction"], rel=0.02)
+    layer = found(ONE_LAYER).layers[0]
+    predicted = lm.counted_matrix(model, [(layer["vx_mps"], layer["vy_mps"])], RATE / 2048, 2048, N * PITCH)[0, 0]
+    assert predicted == pytest.approx(layer["power_fraction"], rel=0.02)
 
 
 def test_fast_layers_are_found_with_the_speed_wide_score(kaon_frozen, monkeypatch):
@@ -76,30 +83,26 @@ def test_fast_layers_are_found_with_the_speed_wide_score(kaon_frozen, monkeypatc
     assert fast(find_frozen_flow(sky, IJ, N, PITCH, RATE)) < 2
 
 
-def test_the_winds_are_refined_back_to_the_truth(kaon_frozen, model):
+def test_the_winds_are_refined_back_to_the_truth(kaon_frozen, refined):
     """The search finds the 13.4 m/s ground layer at 12.75 m/s and the 58 m/s layers at 59-59.5
     (the taper mixes slower-turning spatial frequencies into each peak); refined against the
     model, every layer of at least 10 % of the Cn2 comes back within 0.6 m/s and 2.5 deg
     (measured: 0.07-0.36 m/s, 0.1-1.9 deg)."""
-    sky, found = kaon_frozen
-    first = [(x["vx_mps"], x["vy_mps"]) for x in found.layers]
-    winds = lm.refine_winds(model, correlations(sky, "REFINE_LAGS_S"), lags("REFINE_LAGS_S") / RATE, first)
-    assert true_layer(first[0], 0.6, 2.5) is None  # the ground layer, as found, is too slow
+    first = kaon_frozen[1].layers[0]
+    assert true_layer((first["vx_mps"], first["vy_mps"]), 0.6, 2.5) is None  # the ground layer, as found, is too slow
     strong = [s for s in layer_specs(KAON_FROZEN) if s.cn2_fraction >= 0.1]
-    refined = [true_layer(v, 0.6, 2.5) for v in winds]
-    assert all(s in refined for s in strong), (winds, strong)
+    truths = [true_layer(v, 0.6, 2.5) for v in refined]
+    assert all(s in truths for s in strong), (refined, strong)
 
 
-def test_the_layers_cn2_shares(kaon_frozen, model):
+def test_the_layers_cn2_shares(kaon_frozen, model, refined):
     """Each layer's share of the power, fitted to the modes' correlations at 2-200 ms and
     normalised over the layers found, against its Cn2 share normalised the same way: within 0.04
     for each (measured: 0.01-0.03 high; the 190 and 105 deg layers, 4.6 and 2.7 %, are not found,
     and their power goes to the others)."""
-    sky, found = kaon_frozen
-    winds = lm.refine_winds(model, correlations(sky, "REFINE_LAGS_S"), lags("REFINE_LAGS_S") / RATE,
-                            [(x["vx_mps"], x["vy_mps"]) for x in found.layers])
-    shares = lm.layer_shares(model, correlations(sky, "FRACTION_LAGS_S"), lags("FRACTION_LAGS_S") / RATE, winds)
-    truth = [true_layer(v, 1.0, 3.0) for v in winds]
+    shares = lm.layer_shares(model, correlations(kaon_frozen[0], "FRACTION_LAGS_S"), lags("FRACTION_LAGS_S") / RATE,
+                             refined)
+    truth = [true_layer(v, 1.0, 3.0) for v in refined]
     assert all(t is not None for t in truth)
     true_shares = np.array([t.cn2_fraction for t in truth])
     assert np.allclose(shares / shares.sum(), true_shares / true_shares.sum(), atol=0.04)
