@@ -24,6 +24,7 @@ Choices forced by VIP 2.1.1 (see docs/PITFALLS.md):
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -80,29 +81,44 @@ def ring_apertures(frame: np.ndarray, fwhm_px: float, step_px: float = 1.0,
     ``frame`` may be a cube (n, ny, nx): ``sums[k]`` is then (n, apertures), each frame's sums
     on the same apertures. The sums are photutils' exact-overlap weights (its
     ``aperture_photometry``, ``method = "exact"``) applied to every frame at once."""
-    import vip_hci as vip
-    from photutils.aperture import CircularAperture
-
     data = np.asarray(frame, dtype=float)
     if data.ndim not in (2, 3):
         raise PipelineInputError(f"A noise curve needs a 2-D frame or a cube, not shape {data.shape}.")
     cube = data if data.ndim == 3 else data[None]
     init = fwhm_px if init_rad_px is None else init_rad_px
-    cy, cx = vip.var.frame_center(cube[0])
-    n_rings = int(np.floor((cy - init) / step_px)) - 1
     seps, sums = [], []
-    for k in range(n_rings):
-        rad = abs(init + step_px * k)
-        n_points = 2 * np.pi * rad / fwhm_px
-        t = np.deg2rad(360.0 / n_points * np.arange(int(n_points)))
-        xy = np.c_[cx + rad * np.cos(t), cy + rad * np.sin(t)]
-        ring = np.empty((cube.shape[0], len(xy)))
-        for i, mask in enumerate(CircularAperture(xy, fwhm_px / 2).to_mask(method="exact")):
-            large, small = mask.get_overlap_slices(cube.shape[1:])
-            ring[:, i] = np.einsum("nij,ij->n", cube[:, large[0], large[1]], mask.data[small])
+    for rad, apertures in _ring_masks(cube.shape[1:], float(fwhm_px), float(step_px), float(init)):
+        ring = np.empty((cube.shape[0], len(apertures)))
+        for i, (large, weights) in enumerate(apertures):
+            ring[:, i] = np.einsum("nij,ij->n", cube[:, large[0], large[1]], weights)
         sums.append(ring if data.ndim == 3 else ring[0])
         seps.append(rad)
     return np.array(seps), sums
+
+
+@functools.lru_cache(maxsize=16)
+def _ring_masks(shape: tuple[int, int], fwhm_px: float, step_px: float, init_px: float) -> tuple:
+    """The rings of :func:`ring_apertures` on a frame of ``shape``: ``(radius, apertures)`` each,
+    an aperture its slices into the frame and photutils' exact-overlap weights there. Made once
+    per geometry (both halves' curves and every fake-companion pass share them); read only."""
+    import vip_hci as vip
+    from photutils.aperture import CircularAperture
+
+    cy, cx = vip.var.frame_center(np.empty(shape))
+    rings = []
+    for k in range(int(np.floor((cy - init_px) / step_px)) - 1):
+        rad = abs(init_px + step_px * k)
+        n_points = 2 * np.pi * rad / fwhm_px
+        t = np.deg2rad(360.0 / n_points * np.arange(int(n_points)))
+        xy = np.c_[cx + rad * np.cos(t), cy + rad * np.sin(t)]
+        apertures = []
+        for mask in CircularAperture(xy, fwhm_px / 2).to_mask(method="exact"):
+            large, small = mask.get_overlap_slices(shape)
+            weights = mask.data[small]
+            weights.flags.writeable = False
+            apertures.append((large, weights))
+        rings.append((rad, tuple(apertures)))
+    return tuple(rings)
 
 
 def noise_curve(frame: np.ndarray, fwhm_px: float, step_px: float = 1.0,
