@@ -33,10 +33,11 @@ def half_statistics(halves: dict[str, Half], settle_frames: int) -> dict[str, di
 def dataset_summary(cfg: Config, system: AOSystem, camera: ScienceCamera, halves: dict[str, Half],
                     psf: np.ndarray, perfect: np.ndarray, frames: FrameMaker, state: SkyState, *,
                     settle_frames: int, training_frames_run: int, predictor_radius: float | None,
-                    frozen_flow: dict, wall_seconds: float) -> dict:
+                    frozen_flow: dict, ao_jumps: dict[str, int], wall_seconds: float) -> dict:
     """The summary of a dataset whose halves are written: ``psf`` and ``perfect`` its off-axis
     and perfect PSFs (DN per frame), ``frames`` what made its frames, ``state`` the sky's state at
-    its end (the predictor's state)."""
+    its end (the predictor's state), ``ao_jumps`` each half's jumps of the AO clock (its dropped
+    frames' included)."""
     stats = half_statistics(halves, settle_frames)
     sched = frames.schedule
     return {
@@ -57,7 +58,7 @@ def dataset_summary(cfg: Config, system: AOSystem, camera: ScienceCamera, halves
         "snapshots_per_science_frame": sched.snapshots,
         "segments_per_science_frame": sched.n_segments,
         "burn_in_frames": sched.burn_in_frames,
-        "ao_jumps": state.jumps,
+        "ao_jumps": ao_jumps,
         "frame_statistics": "exposure" if frames.exposure else ("exact" if cfg.science.exact else "segments"),
         # e2e.science.exposure, measured on each half's probe (empty unless frame_statistics = exposure)
         "speckle_lifetime_3lod_s": {k: v["lifetime_3lod_s"] for k, v in frames.speckle.items()},

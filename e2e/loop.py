@@ -124,6 +124,10 @@ class ClosedLoop:
         if not any(other is listener for other in self.listeners):
             self.listeners.append(listener)
 
+    def stop_listening(self, listener: Listener) -> None:
+        """``listener`` is handed no frame from now on."""
+        self.listeners = [other for other in self.listeners if other is not listener]
+
     def _learners(self) -> list:
         """The listeners, then the controller if it learns and is not one of them."""
         learners = list(self.listeners)

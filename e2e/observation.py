@@ -85,6 +85,7 @@ class Observation:
         self.training_frames_run = 0
         self.predictor_radius = None
         self.frozen_flow = dict(NOT_MEASURED)  # until trained
+        self.ao_jumps = {}  # per half, the AO clock's jumps from its branch's start to its last frame
 
     def run(self) -> dict:
         halves = {}
@@ -104,31 +105,32 @@ class Observation:
         """As on sky: the integrator's frames (after the loop has settled), training, the swap,
         the predictor's frames."""
         self.frames.run_ao(self.state, self.settle_frames)
-        self._half(halves, "integrator")
+        self._half(halves, "integrator", drop=False)
         self.train()
         self._swap()
-        self._dropped_frames()
         self._half(halves, "predictor")
 
     def _run_paired(self, halves: dict) -> None:
         """Train, fork the state, both controllers on the same stretch of sky."""
         self.train()
         fork = self.fork()
-        self._dropped_frames()  # the same stretch as the predictor's swap
-        self._half(halves, "integrator")
+        self._half(halves, "integrator")  # its dropped frames: the same stretch as the predictor's swap
         self.state = fork
         self._swap()
-        self._dropped_frames()
         self._half(halves, "predictor")
 
-    def _half(self, halves: dict, name: str) -> None:
-        """One controller's science frames, written."""
+    def _half(self, halves: dict, name: str, drop: bool = True) -> None:
+        """One controller's science frames, written, after the dropped frames if ``drop``."""
+        jumps = self.state.jumps
+        if drop:
+            self._dropped_frames()
         half = halves[name] = self.frames.start_half(self.state, dataset_files.new_half(
             self.out, name, self.cfg, self.system, self.state.camera, self.frames.schedule.ao_frames))
         for _ in range(half.n_frames):
             self.frames.science_frame(self.state, half)
         self.frames.write_held_frames(self.state, half)
         dataset_files.finish_half(self.out, half)
+        self.ao_jumps[name] = self.state.jumps - jumps
 
     def _dropped_frames(self) -> None:
         """The frames contaminated by the swap: their AO is run, nothing of them is kept."""
@@ -148,7 +150,7 @@ class Observation:
         while not predictor.predictor_on:
             self.frames.run_ao(self.state, n_ao)
             self.training_frames_run += n_ao
-        loop.listeners.remove(recorder)
+        loop.stop_listening(recorder)
         self.frozen_flow = measured_frozen_share(recorder, recorder.buffer.count - self.settle_frames,  # settled
                                                  self.system, self.cfg)
 
@@ -175,6 +177,7 @@ class Observation:
         summary = dataset_summary(self.cfg, self.system, camera, halves, psf, perfect, self.frames, self.state,
                                   settle_frames=self.settle_frames, training_frames_run=self.training_frames_run,
                                   predictor_radius=self.predictor_radius, frozen_flow=self.frozen_flow,
+                                  ao_jumps=self.ao_jumps,
                                   wall_seconds=time.perf_counter() - self.t_start)
         atomic_write_json(self.out / "summary.json", summary)
         return summary

@@ -16,6 +16,7 @@ The dataset is laid out as in ``docs/FORMATS.md`` (``integrator/`` and ``predict
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +60,8 @@ def build_report(directory: str | Path, out: str | Path | None = None, *, overwr
     ``out`` (default ``directory/report``) must be new, empty, or an earlier report with
     ``overwrite`` (whose listed files are removed first, no other file: ``pwfc_files.folders``);
     ``overrides`` are :class:`~pipelines.process.ContrastSettings` fields (e.g. ``nbranch``).
+    The headlines returned name the dataset and the report's folder as given; ``report.json``
+    names them relative to the report's folder.
     """
     root, psf, summary, settings = _read_dataset(directory, overrides)
     halves, tele, strehl_inputs = _read_halves(root), _read_telemetry(root), _read_strehl_inputs(root)
@@ -74,7 +77,8 @@ def build_report(directory: str | Path, out: str | Path | None = None, *, overwr
             blocks = min(frames.values()) if frames else DEFAULT_BLOCKS
             result["table1"] = _telemetry(tele, out, figdir, pair.gain_3lod, int(blocks))
         result["strehl"] = _strehl(strehl_inputs, psf, figdir, tele)
-        io.write_json(out / "report.json", result)
+        # the file names the dataset from where it lies, so it stays true when both move (a campaign's)
+        io.write_json(out / "report.json", {**result, "dataset": os.path.relpath(root, out), "outputs": "."})
     return result
 
 

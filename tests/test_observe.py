@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from astropy.io import fits
 
-from conftest import radius_lod, tiny_dict, tiny_observation
+from conftest import GEOMETRY_ONLY, radius_lod, tiny_dict, tiny_observation
 from e2e.config import ConfigError, config_from_dict
 from e2e.observation import observe
 
@@ -57,13 +57,16 @@ def test_dataset_files_follow_the_format(dataset):
 
 
 def test_angles_follow_the_sky_and_the_swap_costs_the_dropped_frames(dataset):
-    out, _ = dataset
+    out, summary = dataset
     a_int = fits.getdata(out / "integrator" / "angles.fits")
     a_pred = fits.getdata(out / "predictor" / "angles.fits")
     steps = np.diff(np.concatenate([a_int, a_pred]))
     assert np.all(np.sign(steps) == np.sign(steps[0]))
     # one frame dropped between the halves: that step spans two frames
     assert steps[2] == pytest.approx(2 * np.mean(np.concatenate([steps[:2], steps[3:]])), rel=0.1)
+    # and the AO clock jumps to every segment of it, as to each science frame's
+    jumps = summary["ao_jumps"]
+    assert jumps["predictor"] - jumps["integrator"] == summary["segments_per_science_frame"] > 1
 
 
 def test_starphot_is_the_flux_in_a_fwhm_aperture(dataset):
@@ -79,7 +82,7 @@ def test_angles_stay_continuous_through_a_zenith_transit(tmp_path):
     (no 360 deg jump), so the total rotation is the real one. The swap at transit (hour angle
     -0.0563 h at the first frame), where the crossing is, so that the halves rotate alike."""
     cfg = tiny_observation(target={"dec_deg": 22.0, "hour_angle_start_h": -0.0563},
-                           observation={"frames_per_controller": 4, "drop_frames": 0})
+                           observation={"frames_per_controller": 4, "drop_frames": 0}, science=GEOMETRY_ONLY)
     observe(cfg, tmp_path)
     angles = np.concatenate([fits.getdata(tmp_path / h / "angles.fits") for h in ("integrator", "predictor")])
     assert np.max(np.abs(np.diff(angles))) < 90
@@ -101,7 +104,7 @@ def test_companion_returns_to_its_position_after_vip_derotation(tmp_path):
     pa, sep_lod = 30.0, 4.0
     cfg = tiny_observation(target={"companions": [{"separation_lod": sep_lod, "position_angle_deg": pa,
                                                    "contrast": 0.05}], "dec_deg": 21.0},
-                           science={"ncpa_rms_nm": 0.0, "quasistatic_rms_nm": 0.0})
+                           science={"ncpa_rms_nm": 0.0, "quasistatic_rms_nm": 0.0, **GEOMETRY_ONLY})
     summary = observe(cfg, tmp_path)
     cube = fits.getdata(tmp_path / "integrator" / "cube.fits").astype(float)
     angles = fits.getdata(tmp_path / "integrator" / "angles.fits").astype(float)
@@ -131,7 +134,7 @@ def test_internal_source_gives_raw_noise_curves(tmp_path):
     """Daytime: no field rotation, so the pipelines report the raw noise curves (no ADI)."""
     from pipelines.report import build_report
 
-    cfg = tiny_observation(observation={"field_rotation": False}, atmosphere={"mode": "dm"})
+    cfg = tiny_observation(observation={"field_rotation": False}, atmosphere={"mode": "dm"}, science=GEOMETRY_ONLY)
     observe(cfg, tmp_path)
     assert np.ptp(fits.getdata(tmp_path / "integrator" / "angles.fits")) == 0
     report = build_report(tmp_path)
@@ -240,6 +243,9 @@ def test_paired_halves_see_the_same_sky(paired):
     np.testing.assert_array_equal(streams[0]["seeing_arcsec"], streams[1]["seeing_arcsec"])
     assert not np.array_equal(streams[0]["cl_full_nm"], streams[1]["cl_full_nm"])
     assert not streams[0]["predictor_on"].any() and streams[1]["predictor_on"].all()
+    # each half's AO clock jumps to the same segments, the dropped frame's included
+    segments = (3 + 1) * summary["segments_per_science_frame"]
+    assert summary["ao_jumps"] == {"integrator": segments, "predictor": segments}
 
 
 def _integrator_frames(tmp_path, n_frames, evolution="slow", **science):

@@ -1,5 +1,6 @@
 """``pwfc contrast`` and ``pwfc report``: outputs, and one clear error with exit status 2 for each
 kind of bad input (through e2e/cli.py, which owns the terminal)."""
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -149,7 +150,9 @@ def test_report_rebuilds_tables_and_figures_of_a_dataset(tmp_path):
         for ext in ("png", "pdf"):
             assert (out / "figures" / f"{name}.{ext}").is_file(), name
     assert (out / "final_frame_integrator.fits").is_file()
-    assert (out / "table1.json").is_file() and (out / "report.json").is_file()
+    assert (out / "table1.json").is_file()
+    report = json.loads((out / "report.json").read_text())  # the dataset named from the report: true if both move
+    assert report["dataset"] == ".." and report["outputs"] == "."
 
 
 def test_report_of_a_missing_directory_is_exit_status_2(tmp_path, capsys):

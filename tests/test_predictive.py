@@ -232,7 +232,7 @@ def test_simulate_reports_the_stability_of_the_loop_with_the_fitted_predictor():
 def test_a_predictor_learns_from_each_frame_once_before_and_after_the_swap():
     """One protocol: the loop hands each frame once to its listeners and to a controller that
     learns, so a predictor that listens, is swapped in and goes on listening (retraining) has
-    seen every frame once; a recorder beside it too."""
+    seen every frame once; a recorder beside it too, until it stops listening."""
     from e2e.control.predictive import make_controller
     from e2e.frozen_share import PolRecorder
 
@@ -254,3 +254,6 @@ def test_a_predictor_learns_from_each_frame_once_before_and_after_the_swap():
     assert trainee.strategy.frames_seen == loop.k - 5
     assert recorder.buffer.count == loop.k
     assert len(trainee.fit_seconds) == 1 + 120 // 50  # trained, then retrained every 50 frames
+    loop.stop_listening(recorder)
+    loop.run(10)
+    assert recorder.buffer.count == loop.k - 10 and trainee.strategy.frames_seen == loop.k - 5
