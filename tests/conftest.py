@@ -62,6 +62,12 @@ def to_toml(data: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: science settings for a dataset whose test reads its geometry, files or pipeline, not its frames'
+#: speckle statistics: the snapshots averaged as they are, so no speckle probe (2 x 2000 AO frames
+#: imaged, most of a tiny dataset's time) is run
+GEOMETRY_ONLY = {"frame_statistics": "segments"}
+
+
 def tiny_observation(**extra):
     """The tiny config of a ``pwfc observe`` dataset (a 2nd-order EOF predictor, 3 frames per
     half of 0.05 s of AO), sections updated by ``extra``."""

@@ -8,7 +8,7 @@ from scipy.signal import welch
 
 import e2e
 import pipelines
-from conftest import TINY, tiny_observation
+from conftest import GEOMETRY_ONLY, TINY, tiny_observation
 from e2e.config import ConfigError, config_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,7 +58,7 @@ def test_contrast_gain_of_a_dataset_is_the_report_s(tmp_path):
     out = tmp_path / "obs"
     # near the zenith (17 deg of rotation per half): at the tiny config's 4.5 deg the companions at
     # 3 lambda/D are all self-subtracted (throughput 0 to 1e-3) and the gain there can be NaN
-    e2e.observe(tiny_observation(target={"dec_deg": 21.0}), out)
+    e2e.observe(tiny_observation(target={"dec_deg": 21.0}, science=GEOMETRY_ONLY), out)
     settings = {"nbranch": 1, "fc_iterations": 1}
     pair = pipelines.contrast_gain(out, **settings)
     report = pipelines.build_report(out, tmp_path / "report", **settings)

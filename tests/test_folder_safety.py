@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 import e2e
-from conftest import tiny_dict
+from conftest import GEOMETRY_ONLY, tiny_dict
 from e2e.cli import main
 from e2e.config import ConfigError
 from e2e.config.campaign import load_campaign
@@ -22,7 +22,7 @@ from pwfc_files.folders import MANIFEST, campaign_names
 SYSTEM = tiny_dict(
     predictor={"kind": "eof", "order": 2, "training_frames": 200, "gain": 0.3, "num_modes": 30, "ho_gain": 0.0},
     observation={"frames_per_controller": 3, "drop_frames": 0},
-    science={"subarray_px": 128, "ao_seconds_per_frame": 0.02, "snapshot_every": 10},
+    science={"subarray_px": 128, "ao_seconds_per_frame": 0.02, "snapshot_every": 10, **GEOMETRY_ONLY},
     target={"dec_deg": 25.0, "hour_angle_start_h": -0.05},
     loop={"seconds": 0.05, "settle_s": 0.02})
 
@@ -199,7 +199,7 @@ def test_observe_raw_rerun_with_fewer_frames_leaves_no_stale_file(configs, tmp_p
 
 def test_contrast_and_report_need_overwrite_and_keep_a_user_file(configs, tmp_path, capsys):
     out = tmp_path / "report"
-    assert main(argv("report", configs, out)) == 0
+    assert main(argv("report", configs, out) + ["--nbranch", "1"]) == 0  # one branch: the files are the same
     assert listed(out) == files_under(out) and "report.json" in listed(out)
     (out / "figures" / "mine.png").write_text("mine")
     before = snapshot(out)

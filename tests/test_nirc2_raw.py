@@ -8,7 +8,7 @@ import pyklip.instruments.NIRC2 as pyklip_nirc2
 from astropy.io import fits
 
 import e2e
-from conftest import tiny_observation
+from conftest import GEOMETRY_ONLY, tiny_observation
 from e2e import sky
 from e2e.config import ConfigError
 from e2e.nirc2_raw import _hms, sampling
@@ -24,7 +24,8 @@ def raw_sequence(tmp_path_factory):
     cfg = tiny_observation(
         observation={"frames_per_controller": 12, "drop_frames": 0, "date_obs": "2021-07-28", "start_utc_h": 23.9975},
         science={"subarray_px": 128, "readout_px": 128, "itime_s": 20.0, "coadds": 3,
-                 "ao_seconds_per_frame": 0.02, "snapshot_every": 5, "segments_per_frame": 2, "burn_in_frames": 2},
+                 "ao_seconds_per_frame": 0.02, "snapshot_every": 5, "segments_per_frame": 2, "burn_in_frames": 2,
+                 **GEOMETRY_ONLY},
         target={"dec_deg": 30.0, "hour_angle_start_h": -0.05, "mag_science": 5.0,
                 "companions": [{"separation_lod": SEPARATION_LOD, "position_angle_deg": POSITION_ANGLE_DEG,
                                 "contrast": 1e-2}]})
