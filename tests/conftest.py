@@ -1,8 +1,11 @@
 """Shared fixtures: a private calibration cache, tiny system configs that run in seconds, small
-science cameras; the ``slow`` marker (skipped unless ``--runslow``, as HCIPy's tests do)."""
+science cameras; the ``slow`` marker (skipped unless ``--runslow``, as HCIPy's tests do); the
+groups in which pytest-xdist hands the modules to its workers (pyproject's ``-n auto --dist
+loadgroup``)."""
 from __future__ import annotations
 
 import copy
+import os
 
 import numpy as np
 import pytest
@@ -30,12 +33,20 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "slow: a full-size test of minutes, run with --runslow")
 
 
+#: modules whose tests read the same session data, run on one worker: the tiny datasets
+#: (:func:`tiny_dataset`), the skies sampled and searched once (test_frozen_flow)
+SHARED_DATA = {"test_observe": "tiny_datasets", "test_regression": "tiny_datasets",
+               "test_frozen_flow": "skies", "test_layer_model": "skies"}
+
+
 def pytest_collection_modifyitems(config, items):
-    if config.getoption("--runslow"):
-        return
-    skip = pytest.mark.skip(reason="slow: run with --runslow")
+    """Each module's tests on one xdist worker (its module fixtures made once), the modules of
+    :data:`SHARED_DATA` together; the slow tests skipped unless ``--runslow``."""
+    skip = None if config.getoption("--runslow") else pytest.mark.skip(reason="slow: run with --runslow")
     for item in items:
-        if item.get_closest_marker("slow") is not None:
+        module = item.module.__name__.rsplit(".", 1)[-1]
+        item.add_marker(pytest.mark.xdist_group(SHARED_DATA.get(module, module)))
+        if skip is not None and item.get_closest_marker("slow") is not None:
             item.add_marker(skip)
 
 
@@ -114,8 +125,14 @@ def tiny_paired_dataset(tmp_path_factory):
 
 @pytest.fixture(autouse=True, scope="session")
 def _private_cache(tmp_path_factory):
+    """The run's own calibration cache, shared by its xdist workers (their common base folder;
+    the cache's writes are atomic, so two workers calibrating the same system both write whole
+    files)."""
     mp = pytest.MonkeyPatch()
-    mp.setenv("PWFC_CACHE", str(tmp_path_factory.mktemp("pwfc-cache")))
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    (shared / "pwfc-cache").mkdir(exist_ok=True)
+    mp.setenv("PWFC_CACHE", str(shared / "pwfc-cache"))
     yield
     mp.undo()
 
