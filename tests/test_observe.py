@@ -214,7 +214,9 @@ def test_a_fork_holds_every_random_state_of_the_exposure_frames(tmp_path):
     those made without it, bit for bit."""
     from e2e.observation import Observation
 
-    obs = Observation(tiny_observation(observation={"protocol": "paired"}), tmp_path)
+    # the shortest probe the config allows: what is forked, not what the probe measures, is tested
+    obs = Observation(tiny_observation(observation={"protocol": "paired"}, science={"speckle_probe_frames": 64}),
+                      tmp_path)
     assert obs.frames.exposure
     obs.train()
     fork = obs.fork()
