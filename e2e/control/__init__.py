@@ -32,7 +32,11 @@ class LoopFrame:
 
 
 class Controller(Protocol):
-    """What the loop needs from a controller: the next DM command from this frame's streams."""
+    """What the loop needs from a controller: the next DM command from this frame's streams.
+
+    A controller keeps no history of its own commands: V(t-1) is the frame's ``previous_v``, the
+    command the DM applied (clipped to its stroke). So a controller swapped in mid-run starts from
+    the command in place (no bump), and clipping cannot wind an integrator up."""
 
     name: str
 
