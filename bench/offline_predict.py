@@ -5,6 +5,7 @@ and its gains on simulated skies beside the closed loop's. Prints ONE JSON objec
     python bench/offline_predict.py skies [--seconds 35] [--out DIR]
     python bench/offline_predict.py layers [--seconds 12]
     python bench/offline_predict.py resim [--seconds 35]
+    python bench/offline_predict.py seeds [--seconds 35] [--seeds 3]
 
 ``timing``: a POL array of ``--frames`` frames x the 349 Keck actuators (two frozen-flow layers
 plus noise, as ``bench/predictors.py``), EOF of order 10 trained on the first half. Ours: the API
@@ -262,6 +263,28 @@ def resim(args) -> dict:
     return out
 
 
+def seeds(args) -> dict:
+    """What the original's interval does not cover: the quickstart's sky (as in ``resim``) under
+    ``--seeds`` other seeds, each run for ``--seconds`` s and evaluated by ``pwfc predict`` with
+    the quickstart's predictor. The spread of their gains is the sky's realisation noise, against
+    which a resimulated sky (a new realisation) is to be judged; the interval of one run's gain
+    covers the sampling noise of its own test frames only."""
+    import e2e
+    from e2e.config.campaign import load_campaign
+
+    qs = ROOT / "configs" / "quickstart.toml"
+    cfg = load_campaign(qs).datasets[0].config
+    out = {"seconds": args.seconds, "runs": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(1, args.seeds + 1):
+            path = Path(tmp) / f"seed{k}.fits"
+            e2e.simulate(cfg.model_copy(update={"seed": cfg.seed + k}), args.seconds).telemetry.write(path)
+            s = e2e.predict(path, None, qs).summary
+            out["runs"].append({"seed": cfg.seed + k, **{key: s[key] for key in ("gain", "gain_lo", "gain_hi",
+                                                                                  "rms_hold_nm", "rms_pred_nm")}})
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="what", required=True)
@@ -272,12 +295,16 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=12.0)
     p = sub.add_parser("resim")
     p.add_argument("--seconds", type=float, default=35.0)
+    p = sub.add_parser("seeds")
+    p.add_argument("--seconds", type=float, default=35.0)
+    p.add_argument("--seeds", type=int, default=3)
     p = sub.add_parser("skies")
     p.add_argument("--seconds", type=float, default=35.0)
     p.add_argument("--out", default=None)
     args = parser.parse_args()
     os.environ.setdefault("MPLBACKEND", "Agg")
-    print(json.dumps({"timing": timing, "skies": skies, "layers": layers, "resim": resim}[args.what](args), indent=1, default=float))
+    print(json.dumps({"timing": timing, "skies": skies, "layers": layers, "resim": resim,
+                      "seeds": seeds}[args.what](args), indent=1, default=float))
 
 
 if __name__ == "__main__":
