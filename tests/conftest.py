@@ -39,15 +39,29 @@ SHARED_DATA = {"test_observe": "tiny_datasets", "test_regression": "tiny_dataset
                "test_frozen_flow": "skies", "test_layer_model": "skies"}
 
 
+#: seconds of the default suite's groups, in one process on the 2-core development machine
+#: (2026-12-23, the largest): the longest are handed out first (pyproject's
+#: ``--no-loadscope-reorder``), so that no worker is left with one at the end. A stale figure
+#: costs only balance.
+GROUP_SECONDS = {"skies": 85, "tiny_datasets": 60, "test_uncertainty": 45, "test_folder_safety": 40,
+                 "test_halo": 24, "test_calibration": 22, "test_pipelines_contrast": 21, "test_loop": 20,
+                 "test_predictive": 17, "test_campaign": 14, "test_pipelines_cli": 14, "test_stability": 13,
+                 "test_api": 13, "test_sky_estimate": 11, "test_predictability": 11}
+
+
 def pytest_collection_modifyitems(config, items):
     """Each module's tests on one xdist worker (its module fixtures made once), the modules of
-    :data:`SHARED_DATA` together; the slow tests skipped unless ``--runslow``."""
+    :data:`SHARED_DATA` together, the longest groups first (:data:`GROUP_SECONDS`); the slow
+    tests skipped unless ``--runslow``."""
     skip = None if config.getoption("--runslow") else pytest.mark.skip(reason="slow: run with --runslow")
+    group = {}
     for item in items:
         module = item.module.__name__.rsplit(".", 1)[-1]
-        item.add_marker(pytest.mark.xdist_group(SHARED_DATA.get(module, module)))
+        group[item.nodeid] = SHARED_DATA.get(module, module)
+        item.add_marker(pytest.mark.xdist_group(group[item.nodeid]))
         if skip is not None and item.get_closest_marker("slow") is not None:
             item.add_marker(skip)
+    items.sort(key=lambda item: -GROUP_SECONDS.get(group[item.nodeid], 0))  # stable: each module's order kept
 
 
 def tiny_dict(**sections) -> dict:
