@@ -10,6 +10,13 @@ import os
 import numpy as np
 import pytest
 
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # one worker per core: each runs BLAS on one thread, or the workers' spinning BLAS threads
+    # outnumber the cores (the simulation itself runs BLAS on one thread whatever this says)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+
 # A small but complete system: 32-px pupil, 16-px PyWFS, 9 x 9 DM (pitch scaled so 9 actuators
 # span the pupil as 21 do at Keck), 40 calibrated KL modes (of the 68 the DM makes on the pupil).
 TINY = {

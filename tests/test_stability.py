@@ -179,29 +179,42 @@ def test_every_config_controls_its_modes_at_their_full_gain(path):
         print(path.name, ctrl.kind, stats)
 
 
-def test_the_fourier_step_filter_with_ho_gain_0_is_unstable(reference_system):
-    """What the modal diagonal fixes: the paper's literal reading (step filter on the voltage map,
-    then the integrator of Table 1) has a spectral radius above 1 with HO gain 0 on the Zernike
-    calibration (measured 1.064, 19 eigenvalues of CM D below -1e-3, at CoF 5 and 300 modes). On
-    the KL calibration it is only marginally stable (0.99003, above the leak; at CoF 3, 0.9909 with
-    one eigenvalue at -0.002), and the modal diagonal is stable on both."""
+def _step_filter_check(calibration, reference_system, unstable: bool) -> None:
+    """The literal step filter (CoF 5, HO gain 0, the reference system's integrator) on
+    ``calibration``: unstable, or only marginally stable; the modal diagonal stable, and unstable
+    at too much gain."""
     system, d = reference_system
     dm = system.dm
     ctrl = system.config.controller.model_copy(update=dict(ho_gain=0.0, cutoff_lod=5.0))
     step = fourier_gain_operator(dm.actuator_ij, 21, dm.cfg.pitch_m, 10.95, 5.0, 1.0, 0.0)
+    literal = step @ calibration.command_matrix(ctrl, modal_gains=False).astype(float)
+    radius = loop_spectral_radius(literal, d, 0.4, 0.99, 1.7)
+    if unstable:
+        assert radius > 1.02 and np.linalg.eigvals(literal @ d).real.min() < -0.05
+    else:
+        assert 0.99 <= radius < 0.995
+    cm = calibration.command_matrix(ctrl).astype(float)
+    ev = np.linalg.eigvals(cm @ d)
+    assert ev.real.min() > -1e-3 and ev.real.max() < 1.01
+    assert loop_spectral_radius(cm, d, 0.4, 0.99, 1.7) < 1.0
+    assert loop_spectral_radius(cm, d, 2.5, 0.99, 1.7) > 1.0  # too much gain
+
+
+def test_the_fourier_step_filter_with_ho_gain_0_is_only_marginal_on_kl(reference_system):
+    """What the modal diagonal fixes: the paper's literal reading (step filter on the voltage map,
+    then the integrator of Table 1) with HO gain 0 is only marginally stable on the KL
+    calibration (0.99003, above the leak; at CoF 3, 0.9909 with one eigenvalue at -0.002); the
+    modal diagonal is stable."""
+    _step_filter_check(reference_system[0].calibration, reference_system, unstable=False)
+
+
+@pytest.mark.slow
+def test_the_fourier_step_filter_with_ho_gain_0_is_unstable_on_zernike(reference_system):
+    """On the Zernike calibration of earlier versions (a second full-size calibration, about 15 s) the
+    literal reading has a spectral radius above 1 (measured 1.064, 19 eigenvalues of CM D below
+    -1e-3, at CoF 5 and 300 modes); the modal diagonal is stable there too."""
     zernike = build_system(config_from_dict({"calibration": {"basis": "zernike"}}))
-    for cal, unstable in ((zernike.calibration, True), (system.calibration, False)):
-        literal = step @ cal.command_matrix(ctrl, modal_gains=False).astype(float)
-        radius = loop_spectral_radius(literal, d, 0.4, 0.99, 1.7)
-        if unstable:
-            assert radius > 1.02 and np.linalg.eigvals(literal @ d).real.min() < -0.05
-        else:
-            assert 0.99 <= radius < 0.995
-        cm = cal.command_matrix(ctrl).astype(float)
-        ev = np.linalg.eigvals(cm @ d)
-        assert ev.real.min() > -1e-3 and ev.real.max() < 1.01
-        assert loop_spectral_radius(cm, d, 0.4, 0.99, 1.7) < 1.0
-        assert loop_spectral_radius(cm, d, 2.5, 0.99, 1.7) > 1.0  # too much gain
+    _step_filter_check(zernike.calibration, reference_system, unstable=True)
 
 
 @pytest.mark.slow
