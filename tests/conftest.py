@@ -46,14 +46,13 @@ SHARED_DATA = {"test_observe": "tiny_datasets", "test_regression": "tiny_dataset
                "test_frozen_flow": "skies", "test_layer_model": "skies"}
 
 
-#: seconds of the default suite's groups, in one process on the 2-core development machine
-#: (2026-12-23, the largest): the longest are handed out first (pyproject's
-#: ``--no-loadscope-reorder``), so that no worker is left with one at the end. A stale figure
-#: costs only balance.
-GROUP_SECONDS = {"skies": 85, "tiny_datasets": 60, "test_uncertainty": 45, "test_folder_safety": 40,
-                 "test_halo": 24, "test_calibration": 22, "test_pipelines_contrast": 21, "test_loop": 20,
-                 "test_predictive": 17, "test_campaign": 14, "test_pipelines_cli": 14, "test_stability": 13,
-                 "test_api": 13, "test_sky_estimate": 11, "test_predictability": 11}
+#: seconds of the default suite's largest groups on the 2-core development machine (two xdist
+#: workers, 2026-12-23): the longest are handed out first (pyproject's ``--no-loadscope-reorder``),
+#: so that no worker is left with one at the end. A stale figure costs only balance.
+GROUP_SECONDS = {"skies": 84, "tiny_datasets": 82, "test_folder_safety": 48, "test_uncertainty": 47,
+                 "test_loop": 34, "test_pipelines_contrast": 33, "test_halo": 31, "test_predictive": 26,
+                 "test_calibration": 24, "test_pipelines_cli": 17, "test_api": 15, "test_stability": 14,
+                 "test_campaign": 14, "test_sky_estimate": 12}
 
 
 def pytest_collection_modifyitems(config, items):
