@@ -37,8 +37,8 @@ def kaon_frozen():
 @pytest.fixture(scope="module")
 def refined(kaon_frozen, model):
     """The winds found in the frozen KAON sky, refined against the model."""
-    sky, found = kaon_frozen
-    first = [(x["vx_mps"], x["vy_mps"]) for x in found.layers]
+    sky, result = kaon_frozen
+    first = [(x["vx_mps"], x["vy_mps"]) for x in result.layers]
     return lm.refine_winds(model, correlations(sky, "REFINE_LAGS_S"), lags("REFINE_LAGS_S") / RATE, first)
 
 
