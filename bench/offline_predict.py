@@ -221,10 +221,12 @@ def layers(args) -> dict:
 
 def resim(args) -> dict:
     """The loop from telemetry to a simulated sky, closed: the quickstart's sky (its first replica)
-    run for ``--seconds`` s as an AOT file; ``pwfc sky`` on it; the quickstart re-run with the
-    measured ``[atmosphere]`` (the same seed), and again with the measured layers but the
-    original's boiling (which separates what the layers' estimate and the boiling's each do to
-    the gain); ``pwfc predict`` on all three, with the quickstart's predictor."""
+    run for ``--seconds`` s as an AOT file; ``pwfc sky`` on it, and ``pwfc sky-loop`` through the
+    quickstart's system (two more runs); the quickstart re-run with the calibrated
+    ``[atmosphere]`` (the same seed), with the POL's own boiling reading, and with the measured
+    layers but the original's boiling (which separates what the layers' estimate and the
+    boiling's each do to the gain); ``pwfc predict`` on all four, with the quickstart's
+    predictor."""
     import e2e
     from e2e.config import config_from_dict
     from e2e.config.base import read_toml
@@ -244,7 +246,11 @@ def resim(args) -> dict:
         data = cfg.model_dump(exclude_none=True)
         kept = {k: v for k, v in data["atmosphere"].items()
                 if k not in ("profile", "wind_direction_deg", "r0_m", "layers", "wind_speed_scale", "outer_scale_m")}
-        runs = {"resimulated": {**kept, **measured},
+        loop = e2e.calibrate_boiling(tmp / "sky", qs, tmp / "sky_loop", args.seconds)
+        calibrated = read_toml(tmp / "sky_loop" / "atmosphere.toml")["atmosphere"]
+        out["boiling_loop"] = loop
+        runs = {"resimulated": {**kept, **calibrated},
+                "resimulated_pol_boiling": {**kept, **measured},
                 "resimulated_true_boiling": {**kept, **{k: v for k, v in measured.items()
                                                         if k not in ("boiling_time_s", "frozen_fraction")}}}
         for name, atmosphere in runs.items():

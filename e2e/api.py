@@ -430,3 +430,13 @@ def predict(telemetry: str | Path, out: str | Path | None = None, config: str | 
                           f"{ctrl.kind.upper()} prediction": (f, result.psd_pred)}, folder.root / "predict_psd",
                          title=f"Temporal error at a lag of {ctrl.lag:g} frames, on the test frames")
     return result
+
+
+def calibrate_boiling(sky: str | Path, config: str | Path, out: str | Path, seconds: float | None = None,
+                      overwrite: bool = False, _labels: dict | None = None) -> dict:
+    """The boiling time ``pwfc sky`` measured, calibrated through the loop of ``config``, as
+    ``pwfc sky-loop`` (:func:`e2e.sky_loop.calibrate_boiling`, whose docstring gives the
+    parameters): returns ``boiling_loop.json``."""
+    from .sky_loop import calibrate_boiling as calibrate
+
+    return calibrate(sky, config, out, seconds, overwrite, _labels)

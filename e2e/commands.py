@@ -116,6 +116,20 @@ def cmd_predict(args) -> int:
     return 0
 
 
+def cmd_sky_loop(args) -> int:
+    from pwfc_files.folders import CLI
+
+    from .sky_loop import calibrate_boiling
+
+    r = calibrate_boiling(args.sky, args.config, args.out, args.seconds, overwrite=args.overwrite, _labels=CLI)
+    lo, hi = r["boiling_time_68_s"]
+    span = f"[{lo if lo is not None else 'inf'}, {hi if hi is not None else 'none'}] s"
+    print(f"The POL reads {r['measured_rate_hz'][0]:.3f}/s; through this loop a sky reads {r['offset_hz']:.3f}/s + "
+          f"{r['slope']:.3f} x its rate; so the sky boils at {r['boiling_time_s'] or 'none'} s {span} (68 %). "
+          f"Wrote {args.out}/atmosphere.toml and boiling_loop.json.")
+    return 0
+
+
 class CampaignBars:
     """An overall bar (runs: datasets and replicas) and one bar per run (AO frames), fed by the
     progress files the tasks write; ``tasks`` is ``[(name, config)]``."""
@@ -209,6 +223,16 @@ def register(sub) -> None:
                    help="override one config value (repeatable), e.g. --set predictor.order=20")
     add_overwrite_argument(p, "predict")
     p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("sky-loop", help="the boiling time pwfc sky measured, calibrated through the loop that "
+                                        "recorded the telemetry (two simulations of the measured sky)")
+    p.add_argument("sky", help="a folder pwfc sky wrote (sky.json, atmosphere.toml)")
+    p.add_argument("--config", required=True, help="TOML config of the system that recorded the telemetry")
+    p.add_argument("--out", required=True, help="output folder: new, empty, or (with --overwrite) its own")
+    p.add_argument("--seconds", type=float, default=None, help="each calibration run's length (s), default the "
+                                                                 "telemetry's")
+    add_overwrite_argument(p, "sky-loop")
+    p.set_defaults(func=cmd_sky_loop)
 
     p = sub.add_parser("run", help="an observing campaign: every [[dataset]], then tables and figures")
     add_config_arguments(p)

@@ -1,5 +1,6 @@
 """What a translating layer puts in the POL's tapered Fourier modes: the forward model behind
-``pwfc sky``'s refined winds, the layers' Cn2 shares and the boiling time.
+``pwfc sky``'s refined winds and the layers' Cn2 shares (and the weights of the boiling's
+scaling, :mod:`pipelines.boiling`).
 
 A mode of :func:`pipelines.frozen_flow.mode_series` is the POL map weighted by
 ``h_m(x) = W(x) exp(-2 pi i k_m.x)`` (``W`` the radial taper, x on the actuators), less its
@@ -71,7 +72,6 @@ class LayerModel:
         ii, jj = (g.ravel() for g in np.meshgrid(np.arange(n), np.arange(n), indexing="ij"))
         keep = (ii != 0) | (jj != 0)  # the modes of mode_series, in its order
         self.ky, self.kx = k[ii[keep]], k[jj[keep]]
-        self.boiling_scale_modes = (np.hypot(self.kx, self.ky) * 2 * pitch_m) ** (2 / 3)  # tau_c / tau_k at k_m
         taper, q = apodizer(ij), tilt_basis(ij)
         response = np.empty((int(keep.sum()), nf * nf))  # |H_m(k)|^2
         for row, (i, j) in enumerate(zip(ii[keep], jj[keep])):
@@ -100,17 +100,6 @@ class LayerModel:
         """(lags, modes) complex: a unit frozen layer's ``R_m(tau) / R_m(0)``."""
         phase = -2j * np.pi * (self.kx_fine * v_mps[0] + self.ky_fine * v_mps[1])
         return np.array([self.weights @ np.exp(phase * tau) for tau in np.atleast_1d(lags_s)])
-
-    def boiling(self, lags_s, boiling_rate_hz: float) -> np.ndarray:
-        """(lags, modes): the decay ``exp(-tau / tau_k)`` of boiling at ``boiling_rate_hz = 1 /
-        tau_c``, ``tau_k = tau_c (|k_m| / k_c)^(-2/3)``, k_c = 1 / (2 pitch) (the simulator's law,
-        Srinath et al. 2015), at each mode's own spatial frequency k_m. Not at each k the mode
-        mixes: the loop's POL holds less of the lowest spatial frequencies than von Karman's
-        spectrum (its tip and tilt hold 44 % of its variance, against 61 % in the phase
-        sampled at the actuators), so its modes are closer to their own k_m than the model's
-        weights say; measured on the simulator's skies, the decay at k_m finds their boiling
-        (0.35 s for 0.3 s, none for frozen flow) where the decay at each k finds none at 0.3 s."""
-        return np.exp(-boiling_rate_hz * np.asarray(lags_s, dtype=float)[:, None] * self.boiling_scale_modes)
 
 
 def counted_matrix(model: LayerModel, velocities, f_step_hz: float, n_bins: int, width_m: float) -> np.ndarray:
@@ -143,31 +132,28 @@ FRACTION_LAGS_S = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
 (choice; docs/SCIENCE.md, "What telemetry says", gives what the shares fitted otherwise do to
 the copy's gain)."""
 
-BOILING_LAGS_S = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6)
-"""Lags (s) at which the layers' correlation is compared with the model's for the boiling: up to
-half a taper's crossing at 10 m/s; beyond, a layer's modelled correlation is too small to weigh."""
-
-BOILING_RATES_HZ = np.concatenate([[0.0], np.geomspace(1 / 30, 20, 40)])
-"""Boiling rates searched, ``1 / boiling_time_s``: none (frozen flow), then 30 s to 50 ms."""
-
 
 def lags_in_frames(lags_s, frame_rate_hz: float) -> np.ndarray:
     """``lags_s`` as whole frames at ``frame_rate_hz`` (rounded, at least 1, each once, sorted)."""
     return np.unique(np.maximum(1, np.rint(np.asarray(lags_s) * frame_rate_hz).astype(int)))
 
 
-def mode_correlations(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: int, pitch_m: float,
-                      lags_frames, blocks: int = 1) -> np.ndarray:
-    """(blocks, lags, modes) complex: ``R_m(tau) / R_m(0)`` of the tapered Fourier modes of
-    ``pol`` (piston, tip and tilt removed first: :func:`remove_tilt`), over each of ``blocks``
-    equal stretches of the record."""
+def mode_coefficients(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: int, pitch_m: float) -> np.ndarray:
+    """(frames, modes) complex128: the tapered Fourier modes of ``pol`` (frames x actuators), piston,
+    tip and tilt removed first (:func:`remove_tilt`), in the order of the model's modes."""
     from .frozen_flow import mode_series
 
-    _, _, c = mode_series(remove_tilt(pol, actuator_ij), actuator_ij, actuators_across, pitch_m)
+    return mode_series(remove_tilt(pol, actuator_ij), actuator_ij, actuators_across, pitch_m)[2].astype(np.complex128)
+
+
+def mode_correlations(coefficients: np.ndarray, lags_frames, blocks: int = 1) -> np.ndarray:
+    """(blocks, lags, modes) complex: ``R_m(tau) / R_m(0)`` of the mode coefficients
+    (:func:`mode_coefficients`) over each of ``blocks`` equal stretches of the record."""
+    c = coefficients
     edges = np.linspace(0, len(c), blocks + 1).astype(int)
     out = []
     for lo, hi in zip(edges[:-1], edges[1:]):
-        b = c[lo:hi].astype(np.complex128)
+        b = c[lo:hi]
         power = np.mean(np.abs(b) ** 2, axis=0)
         out.append([np.mean(b[lag:] * np.conj(b[:-lag]), axis=0) / power for lag in lags_frames])
     return np.array(out)
@@ -218,22 +204,3 @@ def layer_shares(model: LayerModel, correlations: np.ndarray, lags_s, velocities
 
     a, y = _stacked([model.correlation(v, lags_s) for v in velocities], correlations)
     return nnls(a, y)[0]
-
-
-def boiling_fit(model: LayerModel, frozen: list, lags_s, correlations: np.ndarray) -> float:
-    """The boiling rate ``1 / tau_c`` (1/s, >= 0) whose decay (:meth:`LayerModel.boiling`) on the
-    frozen layers' correlations ``frozen`` best explains the modes' ``correlations`` at ``lags_s``,
-    the layers' shares refitted (>= 0, with an unmoving share beside them): the best of
-    ``BOILING_RATES_HZ``, then the least unexplained power between its neighbours."""
-    from scipy.optimize import minimize_scalar, nnls
-
-    def unexplained_at(rate: float) -> float:
-        decay = model.boiling(lags_s, rate)
-        a, y = _stacked([f * decay for f in frozen] + [np.ones_like(correlations)], correlations)
-        return float(nnls(a, y)[1] ** 2 / np.sum(y ** 2))
-
-    grid = [unexplained_at(rate) for rate in BOILING_RATES_HZ]
-    i = int(np.argmin(grid))
-    lo, hi = BOILING_RATES_HZ[max(i - 1, 0)], BOILING_RATES_HZ[min(i + 1, len(BOILING_RATES_HZ) - 1)]
-    return float(minimize_scalar(unexplained_at, bounds=(lo, hi), method="bounded",
-                                 options={"xatol": 1e-3 * max(BOILING_RATES_HZ[i], BOILING_RATES_HZ[1])}).x)

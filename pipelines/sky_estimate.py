@@ -41,8 +41,9 @@ import numpy as np
 
 from .errors import PipelineInputError
 from .frozen_flow import find_frozen_flow
-from .layer_model import (BOILING_LAGS_S, FRACTION_LAGS_S, REFINE_LAGS_S, LayerModel, boiling_fit, lags_in_frames,
-                          layer_shares, mode_correlations, refine_winds)
+from .boiling import BLOCKS, boiling_rate, k_moment
+from .layer_model import (FRACTION_LAGS_S, REFINE_LAGS_S, LayerModel, lags_in_frames, layer_shares, mode_coefficients,
+                          mode_correlations, refine_winds)
 from .pol_input import ModalBasis, check_basis
 
 R0_MODES = (2, 50)
@@ -61,12 +62,8 @@ VON_KARMAN_CONSTANT = 0.023
 WAVELENGTH_R0_M = 500e-9
 
 NO_BOILING_RATE_HZ = 0.01
-"""A boiling rate below 1 / (100 s) is reported as none: telemetry cannot tell it from frozen
-flow (a layer crosses the 12 m taper in about a second)."""
-
-BOILING_BLOCKS = 10
-"""Most blocks of the delete-a-block jackknife of the boiling rate (each at least 5 times the
-longest lag, ``layer_model.BOILING_LAGS_S``; at least 2)."""
+"""A boiling rate below 1 / (100 s) is reported as none: the roughness fit reads pure frozen flow
+as a rate of about 1 / (200 s) on the simulator's skies (:mod:`pipelines.boiling`)."""
 
 
 @dataclass
@@ -80,6 +77,8 @@ class SkyEstimate:
     resolution_hz: float = 0.0
     boiling_time_s: float | None = None
     boiling_time_68_s: list = field(default_factory=list)
+    boiling_rate_hz: float | None = None
+    boiling_rate_sd_hz: float | None = None
     boiling_note: str = ""
 
 
@@ -128,18 +127,15 @@ def estimate_sky(pol, outer_scale_m: float = 20.0, segment_frames: int = 2048, s
     if pol.decimation != 1:
         raise PipelineInputError(f"The POL of {pol.path} keeps one frame in {pol.decimation}: the wind peaks need "
                                  "every loop frame.")
-    series = pol.pol_full_m if pol.pol_full_m is not None else pol.pol_m
-    lit = pol.lit if pol.lit is not None and pol.lit.sum() >= 4 else np.ones(len(pol.actuator_ij), bool)
-    ij = pol.actuator_ij[lit]
-    found = find_frozen_flow(series[:, lit], ij, pol.actuators_across, pol.pitch_m,
-                             pol.frame_rate_hz, segment_frames, seed=seed)
+    series, ij = sky_series(pol)
+    found = find_frozen_flow(series, ij, pol.actuators_across, pol.pitch_m, pol.frame_rate_hz, segment_frames, seed=seed)
     est = SkyEstimate([], round(found.share, 4), detection_threshold=found.null_score,
                       resolution_hz=found.resolution_hz)
+    model = LayerModel(ij, pol.actuators_across, pol.pitch_m, outer_scale_m)
+    coefficients = mode_coefficients(series, ij, pol.actuators_across, pol.pitch_m)
     if found.layers:
-        est.layers, rate, rate_sd = _model_layers(series[:, lit], ij, pol, found.layers, outer_scale_m)
-        _set_boiling(est, rate, rate_sd)
-    else:
-        est.boiling_note = "not measured: no layer found"
+        est.layers = _model_layers(coefficients, model, pol.frame_rate_hz, found.layers)
+    _measure_boiling(est, coefficients, model, pol)
     if basis is None:
         est.r0_note = "not measured: the telemetry carries no modal basis (an AOT file's modes and modes_to_commands)"
     else:
@@ -151,26 +147,43 @@ def estimate_sky(pol, outer_scale_m: float = 20.0, segment_frames: int = 2048, s
     return est
 
 
-def _model_layers(pol_lit: np.ndarray, ij: np.ndarray, pol, found: list[dict], outer_scale_m: float):
-    """(layers with refined winds and Cn2 shares, boiling rate 1/s, its jackknife sd) from the
-    modes' correlations against :class:`pipelines.layer_model.LayerModel`'s (module docstring)."""
-    rate_hz = pol.frame_rate_hz
-    sets = {name: lags_in_frames(lags, rate_hz) for name, lags in
-            (("refine", REFINE_LAGS_S), ("shares", FRACTION_LAGS_S), ("boiling", BOILING_LAGS_S))}
+def sky_series(pol) -> tuple[np.ndarray, np.ndarray]:
+    """(POL frames x actuators, their grid indices) that the sky is measured on: the unbiased POL
+    where the file carries it, on the actuators the pupil lights where it says which (module
+    docstring)."""
+    series = pol.pol_full_m if pol.pol_full_m is not None else pol.pol_m
+    lit = pol.lit if pol.lit is not None and pol.lit.sum() >= 4 else np.ones(len(pol.actuator_ij), bool)
+    return series[:, lit], pol.actuator_ij[lit]
+
+
+def pol_boiling_rate(telemetry, outer_scale_m: float = 20.0) -> tuple[float, float]:
+    """(boiling rate 1/s, its jackknife sd) that :func:`estimate_sky` reads from ``telemetry``
+    (an AOT file or pwfc's ``telemetry.fits``), the layers left unsearched."""
+    from .pol_input import read_pol
+
+    pol = read_pol(telemetry, min_frames=4 * 2048)
+    series, ij = sky_series(pol)
+    model = LayerModel(ij, pol.actuators_across, pol.pitch_m, outer_scale_m)
+    coefficients = mode_coefficients(series, ij, pol.actuators_across, pol.pitch_m)
+    return boiling_rate(coefficients, pol.frame_rate_hz, k_moment(model.weights, model.kx_fine, model.ky_fine,
+                                                                  pol.pitch_m), _blocks(coefficients, pol))
+
+
+def _blocks(coefficients: np.ndarray, pol) -> int:
+    """The jackknife's blocks: one per second of record, 2 to ``BLOCKS``."""
+    return int(np.clip(len(coefficients) / pol.frame_rate_hz, 2, BLOCKS))
+
+
+def _model_layers(coefficients: np.ndarray, model: LayerModel, rate_hz: float, found: list[dict]) -> list[dict]:
+    """The layers found, with their winds refined and their Cn2 shares, from the modes'
+    correlations against :class:`pipelines.layer_model.LayerModel`'s (module docstring)."""
+    sets = {name: lags_in_frames(lags, rate_hz) for name, lags in (("refine", REFINE_LAGS_S), ("shares", FRACTION_LAGS_S))}
     every = np.unique(np.concatenate(list(sets.values())))
-    blocks = int(np.clip(len(pol_lit) // (5 * every[-1]), 2, BOILING_BLOCKS))
-    corr_blocks = mode_correlations(pol_lit, ij, pol.actuators_across, pol.pitch_m, every, blocks)
+    corr = mode_correlations(coefficients, every)[0]
     rows = {name: np.searchsorted(every, lags) for name, lags in sets.items()}
     seconds = {name: lags / rate_hz for name, lags in sets.items()}
-    corr = corr_blocks.mean(axis=0)
-    model = LayerModel(ij, pol.actuators_across, pol.pitch_m, outer_scale_m)
     winds = refine_winds(model, corr[rows["refine"]], seconds["refine"], [(x["vx_mps"], x["vy_mps"]) for x in found])
     shares = layer_shares(model, corr[rows["shares"]], seconds["shares"], winds)
-    frozen = [model.correlation(v, seconds["boiling"]) for v in winds]
-    rate = boiling_fit(model, frozen, seconds["boiling"], corr[rows["boiling"]])
-    others = [boiling_fit(model, frozen, seconds["boiling"],
-                          np.delete(corr_blocks, b, axis=0).mean(axis=0)[rows["boiling"]]) for b in range(blocks)]
-    rate_sd = float(np.sqrt((blocks - 1) / blocks * np.sum((np.array(others) - np.mean(others)) ** 2)))
     total = float(shares.sum()) or 1.0
     layers = []
     for lay, v, share in zip(found, winds, shares):
@@ -181,19 +194,27 @@ def _model_layers(pol_lit: np.ndarray, ij: np.ndarray, pol, found: list[dict], o
                        "cn2_fraction": round(float(share) / total, 4),
                        "found_speed_mps": round(lay["speed_mps"], 2),
                        "found_direction_deg": round(lay["direction_deg"], 1)})
-    return layers, rate, rate_sd
+    return layers
 
 
-def _set_boiling(est: SkyEstimate, rate_hz: float, sd_hz: float) -> None:
-    """The boiling time and its 68 % interval from the rate (1/s) and its sd; a rate below
-    ``NO_BOILING_RATE_HZ`` (or an interval reaching it) leaves the time (or the interval's end)
-    unbounded: None."""
+def _measure_boiling(est: SkyEstimate, coefficients: np.ndarray, model: LayerModel, pol) -> None:
+    """The boiling time and its 68 % interval (:func:`pipelines.boiling.boiling_rate`: the rate and
+    its jackknife sd, over blocks of a second); a rate below ``NO_BOILING_RATE_HZ`` (or an
+    interval reaching it) leaves the time (or the interval's end) unbounded: None."""
+    moment = k_moment(model.weights, model.kx_fine, model.ky_fine, pol.pitch_m)
+    try:
+        rate_hz, sd_hz = boiling_rate(coefficients, pol.frame_rate_hz, moment, _blocks(coefficients, pol))
+    except ValueError as err:
+        est.boiling_note = f"not measured: {err}"
+        return
     to_time = lambda r: None if r < NO_BOILING_RATE_HZ else round(1.0 / r, 3)
+    est.boiling_rate_hz, est.boiling_rate_sd_hz = round(rate_hz, 5), round(sd_hz, 5)
     est.boiling_time_s = to_time(rate_hz)
     est.boiling_time_68_s = [to_time(rate_hz + sd_hz), to_time(rate_hz - sd_hz)]
-    est.boiling_note = ("decorrelation time at the DM's cutoff of the layers' power, tau_k = tau_c (|k| / k_c)^(-2/3), "
-                        "from the modes' correlations at 0.05-0.6 s against frozen layers'; None: no boiling measured "
-                        "(telemetry cannot tell a boiling time much beyond the taper's crossing time from none)")
+    est.boiling_note = ("decorrelation time at the DM's cutoff, tau_k = tau_c (|k| / k_c)^(-2/3), from the term linear "
+                        "in the lag of the modes' structure functions at 1-8 ms (translation is smooth in time, "
+                        "boiling is not); None: no boiling measured. Through a pyramid's loop it is the POL's "
+                        "roughness, which the optical gain lowers (docs/SCIENCE.md)")
 
 
 def atmosphere_toml(est: SkyEstimate, outer_scale_m: float, source: str) -> str:

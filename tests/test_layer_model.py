@@ -5,8 +5,7 @@ whose layers are known.
 - one frozen layer's counted power, predicted by the model (no fitted number);
 - the quickstart's sky (KAON 303, winds doubled), pure frozen flow: the 58 m/s layers found only
   with the speed-wide score; the winds refined back to the truth, which the wind-peak search
-  misses by up to 1.5 m/s; the layers' Cn2 shares;
-- the boiling time of the same sky boiling at 0.3 s, and at 0.1 s."""
+  misses by up to 1.5 m/s; the layers' Cn2 shares (the boiling time: tests/test_boiling.py)."""
 from __future__ import annotations
 
 import numpy as np
@@ -47,7 +46,7 @@ def lags(name: str) -> np.ndarray:
 
 
 def correlations(sky, name: str) -> np.ndarray:
-    return lm.mode_correlations(sky, IJ, N, PITCH, lags(name))[0]
+    return lm.mode_correlations(lm.mode_coefficients(sky, IJ, N, PITCH), lags(name))[0]
 
 
 def true_layer(v, tolerance_mps: float, tolerance_deg: float):
@@ -106,19 +105,3 @@ def test_the_layers_cn2_shares(kaon_frozen, model, refined):
     assert all(t is not None for t in truth)
     true_shares = np.array([t.cn2_fraction for t in truth])
     assert np.allclose(shares / shares.sum(), true_shares / true_shares.sum(), atol=0.04)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("boiling_s", [0.1, 0.3])
-def test_the_boiling_time_is_measured(model, boiling_s):
-    """The quickstart's sky translating and boiling at ``boiling_s`` (at the DM cutoff): the
-    boiling time measured within 20 % (measured: 0.287 s for 0.3). Beyond about 0.5 s the
-    measurement loses its hold (docs/SCIENCE.md: 1 s reads 0.8 s here, 1.7 s through the loop)."""
-    sky = sampled_sky(AtmosphereConfig(wind_speed_scale=2.0, boiling_time_s=boiling_s), 12.0)
-    found = find_frozen_flow(sky, IJ, N, PITCH, RATE)
-    winds = lm.refine_winds(model, correlations(sky, "REFINE_LAGS_S"), lags("REFINE_LAGS_S") / RATE,
-                            [(x["vx_mps"], x["vy_mps"]) for x in found.layers])
-    seconds = lags("BOILING_LAGS_S") / RATE
-    rate = lm.boiling_fit(model, [model.correlation(v, seconds) for v in winds], seconds,
-                          correlations(sky, "BOILING_LAGS_S"))
-    assert 1 / rate == pytest.approx(boiling_s, rel=0.2)
