@@ -11,17 +11,20 @@ controllable power, and r0.
   ``f = -k.v`` lined up across the modes). Each layer's ``power_fraction`` is the share of the
   controllable power in its peaks; their sum, the frozen share, is what Poyneer et al. report
   (a lower bound on the translating share, docs/SCIENCE.md).
-- **Winds, Cn2 shares, boiling**: against the forward model of :mod:`pipelines.layer_model` (what a
+- **Winds and Cn2 shares**: against the forward model of :mod:`pipelines.layer_model` (what a
   translating layer puts in each tapered mode), on the modes' correlations ``R_m(tau) / R_m(0)``:
   each layer's wind refined at 0.1-0.3 s (the search finds them 0.3-3.5 m/s off: the taper
   mixes slower-turning spatial frequencies into each peak); the layers' shares of the power,
   non-negative least squares at 2-200 ms (from the loop's lag, where they make the integrator's
   error, to where they have turned apart), normalised over the layers found (``cn2_fraction``:
-  the power of layers too weak to be found goes to the others); and the boiling time
-  ``tau_c`` of ``tau_k = tau_c (|k| / k_c)^(-2/3)``, fitted at 0.05-0.6 s, with a 68 %
-  delete-a-block jackknife interval (sampling only). It is measured within 20 % up to about
-  0.5 s; beyond, the layers cross the taper before they boil much, and the model's own error
-  is a factor up to 2 (docs/SCIENCE.md).
+  the power of layers too weak to be found goes to the others).
+- **Boiling**: the rate ``1 / tau_c`` of ``tau_k = tau_c (|k| / k_c)^(-2/3)`` from the term
+  linear in the lag of the modes' structure functions at 1-8 ms (:mod:`pipelines.boiling`:
+  translation is smooth in time, boiling is not), with a 68 % delete-a-block jackknife interval
+  (sampling only); no layer model is needed, so it is measured whether or not a layer is found.
+  It is the sky's rate where the POL is the phase at the actuators; through a pyramid's closed
+  loop the POL looks less rough than the sky, and ``pwfc sky-loop`` (``e2e.sky_loop``) turns
+  the reading into the sky's rate by running the measured sky through the recording system.
 - **r0** (500 nm): from the variances of the POL's modal coefficients, ``a = pinv(M2C) w``, against
   von Karman's, ``var a_i = int |H_i(k)|^2 0.023 r0^(-5/3) (k^2 + L0^-2)^(-11/6) d^2k`` with
   ``H_i`` the Fourier transform of mode i's projection weights on the pupil
