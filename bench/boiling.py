@@ -59,7 +59,11 @@ def loop_run(path: Path, cfg, seconds: float) -> Path:
 def through_loop(keep: Path, seconds: float) -> dict:
     from e2e.config.campaign import load_campaign
     from e2e.sky_loop import _copy_config, line_through
-    from pipelines.sky_estimate import measure_sky, pol_boiling_rate
+    from pipelines.sky_estimate import given_layers, measure_sky
+
+    def pol_boiling_rate(path):
+        r = given_layers(path, [])
+        return r["boiling_rate_hz"], r["boiling_rate_sd_hz"]
 
     cfg = load_campaign(ROOT / "configs" / "quickstart.toml").datasets[0].config
     out = {}

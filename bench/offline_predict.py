@@ -4,7 +4,7 @@ and its gains on simulated skies beside the closed loop's. Prints ONE JSON objec
     python bench/offline_predict.py timing [--frames 60000] [--repeats 3]
     python bench/offline_predict.py skies [--seconds 35] [--out DIR]
     python bench/offline_predict.py layers [--seconds 12]
-    python bench/offline_predict.py resim [--seconds 35]
+    python bench/offline_predict.py resim [--seconds 35] [--keep DIR] [--runs NAME ...]
     python bench/offline_predict.py seeds [--seconds 35] [--seeds 3]
 
 ``timing``: a POL array of ``--frames`` frames x the 349 Keck actuators (two frozen-flow layers
@@ -219,14 +219,18 @@ def layers(args) -> dict:
     return out
 
 
+RESIM_RUNS = ("calibrated", "boiling_68_lo", "boiling_68_hi", "pol_reading", "true_boiling")
+
+
 def resim(args) -> dict:
     """The loop from telemetry to a simulated sky, closed: the quickstart's sky (its first replica)
-    run for ``--seconds`` s as an AOT file; ``pwfc sky`` on it, and ``pwfc sky-loop`` through the
-    quickstart's system (two more runs); the quickstart re-run with the calibrated
-    ``[atmosphere]`` (the same seed), with the POL's own boiling reading, and with the measured
-    layers but the original's boiling (which separates what the layers' estimate and the
-    boiling's each do to the gain); ``pwfc predict`` on all four, with the quickstart's
-    predictor."""
+    run for ``--seconds`` s as an AOT file (kept in, and reused from, ``--keep``); ``pwfc sky`` on
+    it, and ``pwfc sky-loop`` through the quickstart's system (two more runs); the quickstart
+    re-run (the same seed) with ``--runs`` of these skies: the calibrated ``[atmosphere]``
+    (``calibrated``), the same at each end of its boiling time's 68 % interval (``boiling_68_lo``,
+    ``boiling_68_hi``: what the estimate's sampling noise does to the gain), ``pwfc sky``'s own
+    (``pol_reading``), and the calibrated one at the original's boiling (``true_boiling``); ``pwfc
+    predict`` on each and on the original, with the quickstart's predictor."""
     import e2e
     from e2e.config import config_from_dict
     from e2e.config.base import read_toml
@@ -235,30 +239,34 @@ def resim(args) -> dict:
 
     qs = ROOT / "configs" / "quickstart.toml"
     out = {}
+    keep = Path(args.keep) if args.keep else Path(tempfile.mkdtemp())
+    keep.mkdir(parents=True, exist_ok=True)
+    cfg = load_campaign(qs).datasets[0].config
+    original = keep / "b1.fits"  # bench/boiling.py's name for the same run
+    if not original.exists():
+        e2e.simulate(cfg, args.seconds, slopes=True).write_aot(original)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        cfg = load_campaign(qs).datasets[0].config
-        e2e.simulate(cfg, args.seconds, slopes=True).write_aot(tmp / "original.fits")
         t0 = time.perf_counter()
-        sky = measure_sky(tmp / "original.fits", tmp / "sky")
+        sky = measure_sky(original, tmp / "sky")
         out["sky_seconds"] = time.perf_counter() - t0
         measured = read_toml(tmp / "sky" / "atmosphere.toml")["atmosphere"]
         data = cfg.model_dump(exclude_none=True)
         kept = {k: v for k, v in data["atmosphere"].items()
-                if k not in ("profile", "wind_direction_deg", "r0_m", "layers", "wind_speed_scale", "outer_scale_m")}
-        loop = e2e.calibrate_boiling(tmp / "sky", qs, tmp / "sky_loop", args.seconds)
+                if k not in ("profile", "wind_direction_deg", "r0_m", "layers", "wind_speed_scale", "outer_scale_m",
+                             "boiling_time_s", "frozen_fraction")}
+        out["sky_loop"] = e2e.calibrate_sky(tmp / "sky", qs, tmp / "sky_loop", args.seconds)
         calibrated = read_toml(tmp / "sky_loop" / "atmosphere.toml")["atmosphere"]
-        out["boiling_loop"] = loop
-        runs = {"resimulated": {**kept, **calibrated},
-                "resimulated_pol_boiling": {**kept, **measured},
-                "resimulated_true_boiling": {**kept, **{k: v for k, v in measured.items()
-                                                        if k not in ("boiling_time_s", "frozen_fraction")}}}
-        for name, atmosphere in runs.items():
-            e2e.simulate(config_from_dict({**data, "atmosphere": atmosphere}), args.seconds).telemetry.write(
-                tmp / f"{name}.fits")
-        for name in ("original", *runs):
-            s = e2e.predict(tmp / f"{name}.fits", None, qs).summary
-            out[name] = {k: s[k] for k in ("gain", "gain_lo", "gain_hi", "rms_hold_nm", "rms_pred_nm")}
+        lo, hi = out["sky_loop"]["boiling_time_68_s"]
+        skies = {"calibrated": calibrated, "boiling_68_lo": {**calibrated, "boiling_time_s": lo},
+                 "boiling_68_hi": {**calibrated, "boiling_time_s": hi}, "pol_reading": measured,
+                 "true_boiling": {**calibrated, "boiling_time_s": cfg.atmosphere.boiling_time_s}}
+        out["original"] = _offline_gain(original, qs)
+        for name in args.runs:
+            path = tmp / f"{name}.fits"
+            atmosphere = {**kept, **skies[name]}
+            e2e.simulate(config_from_dict({**data, "atmosphere": atmosphere}), args.seconds).telemetry.write(path)
+            out[name] = {"atmosphere": atmosphere, **_offline_gain(path, qs)}
         out["true_atmosphere"] = {"layers": true_layers(cfg),
                                   "r0_m": cfg.atmosphere.r0_m, "boiling_time_s": cfg.atmosphere.boiling_time_s,
                                   "frozen_fraction": cfg.atmosphere.frozen_fraction}
@@ -267,6 +275,14 @@ def resim(args) -> dict:
                       "boiling_time_s": sky.boiling_time_s, "boiling_time_68_s": sky.boiling_time_68_s}
     out["seconds"] = args.seconds
     return out
+
+
+def _offline_gain(path: Path, qs: Path) -> dict:
+    """``pwfc predict``'s headline on ``path`` with the quickstart's predictor."""
+    import e2e
+
+    s = e2e.predict(path, None, qs).summary
+    return {k: s[k] for k in ("gain", "gain_lo", "gain_hi", "rms_hold_nm", "rms_pred_nm")}
 
 
 def seeds(args) -> dict:
@@ -301,6 +317,8 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=12.0)
     p = sub.add_parser("resim")
     p.add_argument("--seconds", type=float, default=35.0)
+    p.add_argument("--keep", default=None, help="folder of the original's AOT file (made if absent)")
+    p.add_argument("--runs", nargs="+", choices=RESIM_RUNS, default=list(RESIM_RUNS))
     p = sub.add_parser("seeds")
     p.add_argument("--seconds", type=float, default=35.0)
     p.add_argument("--seeds", type=int, default=3)

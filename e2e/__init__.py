@@ -1,7 +1,7 @@
 """pwfc end-to-end simulator of the Keck II adaptive-optics loop with its pyramid WFS.
 
 Python API (``e2e/api.py``): ``e2e.load_config``, ``e2e.validate``, ``e2e.simulate``,
-``e2e.observe``, ``e2e.run_campaign``, ``e2e.predict``, ``e2e.calibrate_boiling``.
+``e2e.observe``, ``e2e.run_campaign``, ``e2e.predict``, ``e2e.calibrate_sky``.
 
 Data flow (one way): config -> system (pupil, atmosphere, DM, WFS, calibration) -> loop
 (telemetry) -> science frames -> files -> pipelines -> tables and figures.
@@ -9,7 +9,7 @@ Data flow (one way): config -> system (pupil, atmosphere, DM, WFS, calibration) 
 __version__ = "0.1.0"
 
 #: the Python API (``e2e/api.py``), imported on first use so ``import e2e`` stays light
-__all__ = ["load_config", "validate", "simulate", "observe", "run_campaign", "predict", "calibrate_boiling", "Run"]
+__all__ = ["load_config", "validate", "simulate", "observe", "run_campaign", "predict", "calibrate_sky", "Run"]
 
 
 def __getattr__(name: str):

@@ -432,11 +432,11 @@ def predict(telemetry: str | Path, out: str | Path | None = None, config: str | 
     return result
 
 
-def calibrate_boiling(sky: str | Path, config: str | Path, out: str | Path, seconds: float | None = None,
-                      overwrite: bool = False, _labels: dict | None = None) -> dict:
-    """The boiling time ``pwfc sky`` measured, calibrated through the loop of ``config``, as
-    ``pwfc sky-loop`` (:func:`e2e.sky_loop.calibrate_boiling`, whose docstring gives the
-    parameters): returns ``boiling_loop.json``."""
-    from .sky_loop import calibrate_boiling as calibrate
+def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds: float | None = None,
+                  overwrite: bool = False, _labels: dict | None = None) -> dict:
+    """The sky ``pwfc sky`` measured (its boiling time, its layers' Cn2 shares, r0), calibrated
+    through the loop of ``config``, as ``pwfc sky-loop`` (:func:`e2e.sky_loop.calibrate_sky`,
+    whose docstring gives the parameters): returns ``sky_loop.json``."""
+    from .sky_loop import calibrate_sky as calibrate
 
     return calibrate(sky, config, out, seconds, overwrite, _labels)

@@ -119,14 +119,17 @@ def cmd_predict(args) -> int:
 def cmd_sky_loop(args) -> int:
     from pwfc_files.folders import CLI
 
-    from .sky_loop import calibrate_boiling
+    from .sky_loop import calibrate_sky
 
-    r = calibrate_boiling(args.sky, args.config, args.out, args.seconds, overwrite=args.overwrite, _labels=CLI)
+    r = calibrate_sky(args.sky, args.config, args.out, args.seconds, overwrite=args.overwrite, _labels=CLI)
     lo, hi = r["boiling_time_68_s"]
     span = f"[{lo if lo is not None else 'inf'}, {hi if hi is not None else 'none'}] s"
+    shares = ", ".join(f"{x:.3f}" for x in r["cn2_fractions"]["corrected"])
+    r0 = f"; r0 {r['r0_m']['corrected'] * 100:.1f} cm" if "corrected" in r["r0_m"] else ""
     print(f"The POL reads {r['measured_rate_hz'][0]:.3f}/s; through this loop a sky reads {r['offset_hz']:.3f}/s + "
           f"{r['slope']:.3f} x its rate; so the sky boils at {r['boiling_time_s'] or 'none'} s {span} (68 %). "
-          f"Wrote {args.out}/atmosphere.toml and boiling_loop.json.")
+          f"Cn2 shares less their bias through the loop: {shares}{r0}. "
+          f"Wrote {args.out}/atmosphere.toml and sky_loop.json.")
     return 0
 
 
@@ -224,8 +227,8 @@ def register(sub) -> None:
     add_overwrite_argument(p, "predict")
     p.set_defaults(func=cmd_predict)
 
-    p = sub.add_parser("sky-loop", help="the boiling time pwfc sky measured, calibrated through the loop that "
-                                        "recorded the telemetry (two simulations of the measured sky)")
+    p = sub.add_parser("sky-loop", help="the sky pwfc sky measured (boiling time, Cn2 shares, r0), calibrated through "
+                                        "the loop that recorded the telemetry (two simulations of the measured sky)")
     p.add_argument("sky", help="a folder pwfc sky wrote (sky.json, atmosphere.toml)")
     p.add_argument("--config", required=True, help="TOML config of the system that recorded the telemetry")
     p.add_argument("--out", required=True, help="output folder: new, empty, or (with --overwrite) its own")

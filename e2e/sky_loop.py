@@ -1,19 +1,25 @@
-"""The boiling time through the loop (``pwfc sky-loop``): what the POL's roughness reads for a
-known boiling, found by running the sky that ``pwfc sky`` measured through the user's system.
+"""The sky through the loop (``pwfc sky-loop``): what the telemetry of the recording system reads
+for a known sky, found by running the sky that ``pwfc sky`` measured through that system.
 
 ``pwfc sky`` reads the boiling rate from the term linear in the lag of the POL modes' structure
 functions (:mod:`pipelines.boiling`). At the actuators that is the sky's own rate; through a
 pyramid's closed loop it is not: on the quickstart's system the POL reads ``a + b r`` for a sky
-boiling at rate ``r``, a line (a = 0.085/s, b = 0.485, measured at r = 0, 0.33, 1 and 3.3/s:
+boiling at rate ``r``, a line (a = 0.071/s, b = 0.487, measured at r = 0, 0.33, 1 and 3.3/s:
 docs/SCIENCE.md, "What telemetry says"). The POL passes the turbulence's increments at the
 pyramid's optical gain, below 1 in closed loop, and the rest of it is the DM's own smooth past,
 so it looks less rough than the sky; ``a`` is what the loop's own errors add. Neither number
-belongs to the sky, and neither can be read from the telemetry alone.
+belongs to the sky, and neither can be read from the telemetry alone. The layers' Cn2 shares and
+r0 are read through the same loop, with biases of their own (the ground layer's share 0.32 for
+0.40).
 
 So the measured sky is simulated through the system twice, ``seconds`` each, with the system's
-seed: as pure frozen flow (its reading is ``a``) and boiling at ``PROBE_FACTOR`` times the
-POL's reading (the second point of the line). The sky's rate is then ``(measured - a) / b``,
-with a first-order 68 % interval from the three readings' jackknife sds (sampling only).
+seed: as pure frozen flow (its boiling reading is ``a``) and boiling at ``PROBE_FACTOR`` times
+the POL's reading (the second point of the line). Each run is read as the telemetry was, its
+winds given (:func:`pipelines.sky_estimate.given_layers`). The sky's boiling rate is then
+``(measured - a) / b``, with a first-order 68 % interval from the three readings' jackknife sds
+(sampling only); each share, and r0, is the measured one less its bias, the runs' mean reading
+less what they were given (the bootstrap's bias correction, Efron & Tibshirani 1993, ch. 10: it
+holds where the bias changes little between the measured sky and the truth).
 """
 from __future__ import annotations
 
@@ -75,18 +81,23 @@ def _copy_config(system, measured: dict, **atmosphere):
 
 
 def calibrated_toml(measured: dict, result: dict, source: Path, config) -> str:
-    """The measured ``[atmosphere]`` with the boiling time calibrated through the loop (pure
-    frozen flow where the sky's rate is below pwfc sky's floor), as TOML."""
+    """The measured ``[atmosphere]`` calibrated through the loop (``result``, ``sky_loop.json``):
+    its boiling time (pure frozen flow where the sky's rate is below pwfc sky's floor), its
+    layers' Cn2 shares and its r0, as TOML."""
     lo, hi = result["boiling_time_68_s"]
-    lines = [f"# {source}, the boiling time calibrated through the loop of {config} by pwfc sky-loop",
-             f"# (68 %: {lo if lo is not None else 'inf'} s to {hi if hi is not None else 'none'})", "[atmosphere]"]
+    lines = [f"# {source}, calibrated through the loop of {config} by pwfc sky-loop",
+             f"# boiling time 68 %: {lo if lo is not None else 'inf'} s to {hi if hi is not None else 'none'}",
+             "[atmosphere]"]
     atmosphere = {k: v for k, v in measured.items() if k not in ("boiling_time_s", "frozen_fraction", "layers")}
+    if "corrected" in result["r0_m"]:
+        atmosphere["r0_m"] = result["r0_m"]["corrected"]
     if result["boiling_time_s"] is None:
         atmosphere["frozen_fraction"] = 1.0
     else:
         atmosphere["boiling_time_s"] = result["boiling_time_s"]
     lines += [f"{key} = {json.dumps(value)}" for key, value in atmosphere.items()]
-    for layer in measured.get("layers", []):
+    for layer, share in zip(measured.get("layers", []), result["cn2_fractions"]["corrected"]):
+        layer = {**layer, "cn2_fraction": round(share, 4)}
         lines += ["[[atmosphere.layers]]"] + [f"{key} = {json.dumps(value)}" for key, value in layer.items()]
     return "\n".join(lines) + "\n"
 
@@ -106,31 +117,43 @@ def line_through(measured: tuple[float, float], frozen: tuple[float, float], pro
     return rate, float(np.sqrt((d_m * sm) ** 2 + (d_a * sa) ** 2 + (d_p * sp) ** 2))
 
 
-def calibrate_boiling(sky: str | Path, config: str | Path, out: str | Path, seconds: float | None = None,
-                      overwrite: bool = False, _labels: dict | None = None) -> dict:
-    """The sky's boiling time through ``config``'s loop, as ``pwfc sky-loop`` (module docstring).
+def corrected_shares(measured: list[float], given: list[float], read: list[list[float]]) -> list[float]:
+    """Each layer's Cn2 share less its bias through the loop: the runs were ``given`` the shares
+    and ``read`` back (one list per run); the bias is the mean of read less given (the bootstrap's
+    bias correction, Efron & Tibshirani 1993, ch. 10), the result kept at 1e-4 or more and
+    normalised."""
+    bias = np.mean(np.asarray(read, dtype=float), axis=0) - np.asarray(given, dtype=float)
+    shares = np.maximum(np.asarray(measured, dtype=float) - bias, 1e-4)
+    return (shares / shares.sum()).tolist()
+
+
+def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds: float | None = None,
+                  overwrite: bool = False, _labels: dict | None = None) -> dict:
+    """The sky ``pwfc sky`` measured, calibrated through ``config``'s loop, as ``pwfc sky-loop``
+    (module docstring).
 
     Parameters
     ----------
     sky : str or Path
         A folder ``pwfc sky`` wrote (``sky.json``, ``atmosphere.toml``).
     config : str or Path
-        The system that recorded the telemetry (a pwfc TOML config): its PyWFS, loop, controller,
-        star and seed.
+        The system that recorded the telemetry (a pwfc TOML config, or a campaign: its first
+        dataset): its PyWFS, loop, controller, star and seed.
     out : str or Path
-        Output folder (new, empty, or with ``overwrite`` its own): ``atmosphere.toml`` with the
-        calibrated boiling time, and ``boiling_loop.json``.
+        Output folder (new, empty, or with ``overwrite`` its own): ``atmosphere.toml`` calibrated,
+        and ``sky_loop.json``.
     seconds : float, optional
         Each calibration run's length (s); default the telemetry's own (the same sampling noise).
 
     Returns
     -------
     dict
-        ``boiling_loop.json``: the three readings (rate, sd in 1/s), the line's ``offset_hz`` and
-        ``slope``, and ``boiling_time_s`` with ``boiling_time_68_s``.
+        ``sky_loop.json``: each run's readings; the boiling line's ``offset_hz`` and ``slope``;
+        ``boiling_time_s`` with ``boiling_time_68_s``; the layers' shares as measured, given to the
+        runs, read back and corrected (``cn2_fractions``); r0 likewise (``r0_m``).
     """
     from pipelines.io import atomic_path, write_json
-    from pipelines.sky_estimate import NO_BOILING_RATE_HZ, pol_boiling_rate
+    from pipelines.sky_estimate import NO_BOILING_RATE_HZ, given_layers
     from pwfc_files.folders import API
 
     from .api import simulate
@@ -147,23 +170,41 @@ def calibrate_boiling(sky: str | Path, config: str | Path, out: str | Path, seco
     probe_rate = PROBE_FACTOR * max(rate_m[0], NO_BOILING_RATE_HZ)
     runs = {"frozen": _copy_config(system, measured, frozen_fraction=1.0),
             "probe": _copy_config(system, measured, boiling_time_s=1.0 / probe_rate)}
+    layers = measured.get("layers", [])
+    winds = [(lay["speed_mps"] * np.cos(np.radians(lay["direction_deg"])),
+              lay["speed_mps"] * np.sin(np.radians(lay["direction_deg"]))) for lay in layers]
     folder = OutputFolder(out, "sky-loop", overwrite=overwrite, labels=_labels or API)
     folder.check()
     readings = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, cfg in runs.items():
             simulate(cfg, seconds, slopes=True).write_aot(Path(tmp) / f"{name}.fits")
-            readings[name] = pol_boiling_rate(Path(tmp) / f"{name}.fits")
-    rate, sd = line_through(rate_m, readings["frozen"], readings["probe"], probe_rate)
-    to_time = lambda r: None if r < NO_BOILING_RATE_HZ else round(1.0 / r, 3)
-    result = {"sky": str(sky), "config": str(config), "seconds": seconds,
-              "measured_rate_hz": rate_m, "frozen_rate_hz": list(readings["frozen"]),
-              "probe_boiling_rate_hz": probe_rate, "probe_rate_hz": list(readings["probe"]),
-              "offset_hz": readings["frozen"][0], "slope": (readings["probe"][0] - readings["frozen"][0]) / probe_rate,
-              "boiling_rate_hz": rate, "boiling_rate_sd_hz": sd,
-              "boiling_time_s": to_time(rate), "boiling_time_68_s": [to_time(rate + sd), to_time(rate - sd)]}
+            readings[name] = given_layers(Path(tmp) / f"{name}.fits", winds, record["outer_scale_m"])
+    result = {"sky": str(sky), "config": str(config), "seconds": seconds, "probe_boiling_rate_hz": probe_rate,
+              "runs": readings, **_boiling(rate_m, readings, probe_rate)}
+    given = [lay["cn2_fraction"] for lay in layers]
+    result["cn2_fractions"] = {"measured": [lay["cn2_fraction"] for lay in record["layers"]], "given": given,
+                               "corrected": corrected_shares([lay["cn2_fraction"] for lay in record["layers"]], given,
+                                                             [r["cn2_fractions"] for r in readings.values()])}
+    r0_read = [r["r0_m"] for r in readings.values()]
+    result["r0_m"] = {"measured": record.get("r0_m"), "given": measured.get("r0_m")}
+    if None not in (record.get("r0_m"), measured.get("r0_m"), *r0_read) and not isinstance(measured["r0_m"], list):
+        result["r0_m"]["corrected"] = round(record["r0_m"] - (float(np.mean(r0_read)) - measured["r0_m"]), 4)
     with folder.writing():
-        write_json(folder.root / "boiling_loop.json", result)
+        write_json(folder.root / "sky_loop.json", result)
         with atomic_path(folder.root / "atmosphere.toml") as tmp:
             Path(tmp).write_text(calibrated_toml(measured, result, sky / "atmosphere.toml", config))
     return result
+
+
+def _boiling(measured: tuple[float, float], readings: dict, probe_rate_hz: float) -> dict:
+    """The boiling part of ``sky_loop.json``: the line through the two runs' readings, inverted."""
+    from pipelines.sky_estimate import NO_BOILING_RATE_HZ
+
+    frozen = (readings["frozen"]["boiling_rate_hz"], readings["frozen"]["boiling_rate_sd_hz"])
+    probe = (readings["probe"]["boiling_rate_hz"], readings["probe"]["boiling_rate_sd_hz"])
+    rate, sd = line_through(measured, frozen, probe, probe_rate_hz)
+    to_time = lambda r: None if r < NO_BOILING_RATE_HZ else round(1.0 / r, 3)
+    return {"measured_rate_hz": list(measured), "offset_hz": frozen[0], "slope": (probe[0] - frozen[0]) / probe_rate_hz,
+            "boiling_rate_hz": rate, "boiling_rate_sd_hz": sd,
+            "boiling_time_s": to_time(rate), "boiling_time_68_s": [to_time(rate + sd), to_time(rate - sd)]}

@@ -159,17 +159,25 @@ def sky_series(pol) -> tuple[np.ndarray, np.ndarray]:
     return series[:, lit], pol.actuator_ij[lit]
 
 
-def pol_boiling_rate(telemetry, outer_scale_m: float = 20.0) -> tuple[float, float]:
-    """(boiling rate 1/s, its jackknife sd) that :func:`estimate_sky` reads from ``telemetry``
-    (an AOT file or pwfc's ``telemetry.fits``), the layers left unsearched."""
+def given_layers(telemetry, winds_mps, outer_scale_m: float = 20.0) -> dict:
+    """What :func:`estimate_sky` reads from ``telemetry`` (an AOT file or pwfc's
+    ``telemetry.fits``) when the layers' winds are given (m/s, (vx, vy) each), no search run:
+    ``boiling_rate_hz`` and ``boiling_rate_sd_hz``, the layers' ``cn2_fractions`` (normalised over
+    them) and ``r0_m`` (None without a modal basis). ``pwfc sky-loop`` reads its calibration runs so."""
     from .pol_input import read_pol
 
     pol = read_pol(telemetry, min_frames=4 * 2048)
     series, ij = sky_series(pol)
     model = LayerModel(ij, pol.actuators_across, pol.pitch_m, outer_scale_m)
     coefficients = mode_coefficients(series, ij, pol.actuators_across, pol.pitch_m)
-    return boiling_rate(coefficients, pol.frame_rate_hz, k_moment(model.weights, model.kx_fine, model.ky_fine,
-                                                                  pol.pitch_m), _blocks(coefficients, pol))
+    rate, sd = boiling_rate(coefficients, pol.frame_rate_hz, k_moment(model.weights, model.kx_fine, model.ky_fine,
+                                                                      pol.pitch_m), _blocks(coefficients, pol))
+    lags = lags_in_frames(FRACTION_LAGS_S, pol.frame_rate_hz)
+    shares = layer_shares(model, mode_correlations(coefficients, lags)[0], lags / pol.frame_rate_hz,
+                          [np.asarray(v, dtype=float) for v in winds_mps]) if len(winds_mps) else np.zeros(0)
+    r0 = modal_r0(pol.pol_m, pol.basis, outer_scale_m)[0] if pol.basis is not None else None
+    return {"boiling_rate_hz": rate, "boiling_rate_sd_hz": sd,
+            "cn2_fractions": (shares / (shares.sum() or 1.0)).tolist(), "r0_m": r0}
 
 
 def _blocks(coefficients: np.ndarray, pol) -> int:

@@ -1,8 +1,8 @@
-"""``pwfc sky-loop``: the boiling time through the loop (e2e.sky_loop), with known answers.
+"""``pwfc sky-loop``: the sky through the loop (e2e.sky_loop), with known answers.
 
-- the line's inversion against its formula;
-- a sky whose POL reads exactly what the probe run reads is the probe's rate (the tiny system,
-  the same seed: the calibration's runs are the system's own);
+- the boiling line's inversion against its formula, the shares' bias correction against its;
+- a sky whose POL reads what the probe run reads is given back the probe's rate, on a second
+  line (the tiny system); one whose shares read what the runs read is given back the runs' shares;
 - bad inputs: one sentence, exit 2, no output folder."""
 from __future__ import annotations
 
@@ -33,15 +33,32 @@ def test_a_loop_that_shows_no_boiling_is_refused():
         line_through((0.3, 0.0), (0.2, 0.0), (0.2, 0.0), 0.6)
 
 
-def sky_folder(path, rate_hz: float, frames: int = 8400):
-    """A folder as pwfc sky writes it: sky.json with the POL's boiling reading, atmosphere.toml."""
+LAYERS = [{"cn2_fraction": 0.6, "speed_mps": 10.0, "direction_deg": 0.0},
+          {"cn2_fraction": 0.4, "speed_mps": 20.0, "direction_deg": 90.0}]
+
+
+def sky_folder(path, rate_hz: float, shares=(0.6, 0.4), frames: int = 8400):
+    """A folder as pwfc sky writes it: sky.json with the POL's boiling reading and the layers'
+    shares ``shares`` as measured, atmosphere.toml with LAYERS."""
     path.mkdir()
     (path / "sky.json").write_text(json.dumps({
-        "layers": [], "frozen_share": 0.3, "r0_m": 0.15, "boiling_rate_hz": rate_hz, "boiling_rate_sd_hz": 0.0,
-        "boiling_time_s": 1 / rate_hz, "boiling_time_68_s": [1 / rate_hz, 1 / rate_hz], "frames": frames,
-        "frame_rate_hz": 1000.0, "outer_scale_m": 20.0}))
-    (path / "atmosphere.toml").write_text('[atmosphere]\nprofile = "single"\nr0_m = 0.15\nwind_speed_mps = 15.0\n')
+        "layers": [{**lay, "cn2_fraction": x} for lay, x in zip(LAYERS, shares)], "frozen_share": 0.3, "r0_m": 0.15,
+        "boiling_rate_hz": rate_hz, "boiling_rate_sd_hz": 0.0, "boiling_time_s": 1 / rate_hz,
+        "boiling_time_68_s": [1 / rate_hz, 1 / rate_hz], "frames": frames, "frame_rate_hz": 1000.0,
+        "outer_scale_m": 20.0}))
+    toml = '[atmosphere]\nprofile = "custom"\nr0_m = 0.15\n'
+    for lay in LAYERS:
+        toml += "[[atmosphere.layers]]\n" + "".join(f"{k} = {v}\n" for k, v in lay.items())
+    (path / "atmosphere.toml").write_text(toml)
     return path
+
+
+def test_the_shares_bias_is_removed():
+    """Given 0.6 and 0.4, the runs read 0.5 and 0.5 (and 0.52, 0.48): the bias is -0.09, +0.09, so
+    a measured 0.55, 0.45 becomes 0.64, 0.36."""
+    from e2e.sky_loop import corrected_shares
+
+    assert corrected_shares([0.55, 0.45], [0.6, 0.4], [[0.5, 0.5], [0.52, 0.48]]) == pytest.approx([0.64, 0.36])
 
 
 @pytest.fixture(scope="module")
@@ -51,25 +68,36 @@ def tiny_system(tmp_path_factory):
     return path
 
 
-def test_the_probes_own_reading_is_the_probes_rate(tmp_path, tiny_system):
+def test_the_runs_own_readings_are_given_back(tmp_path, tiny_system):
     """The tiny system: a POL reading 0.6/s puts the probe at 1.2/s. A second sky whose POL reads
-    what that probe read is then measured against a new line (its probe at twice the reading,
-    0.8/s) and must be given back as 1.2/s: the loop's line is straight (measured: slope 0.372 at
-    1.2/s, 0.359 at 0.8/s; 1.243/s given back, within the 0.096/s of its sd)."""
-    from e2e.sky_loop import calibrate_boiling
+    what that probe read is measured against a new line (its probe at twice the reading, 0.8/s)
+    and must be given back as 1.2/s: the loop's line is straight (measured: slope 0.372 at 1.2/s,
+    0.359 at 0.8/s; 1.243/s given back, within the 0.096/s of its sd). A sky whose shares read
+    what the runs read back is given the runs' own shares, and its atmosphere.toml holds them."""
+    from e2e.sky_loop import calibrate_sky
 
-    first = calibrate_boiling(sky_folder(tmp_path / "sky", 0.6), tiny_system, tmp_path / "out")
+    first = calibrate_sky(sky_folder(tmp_path / "sky", 0.6), tiny_system, tmp_path / "out")
     assert first["probe_boiling_rate_hz"] == pytest.approx(1.2)
     assert first["slope"] > 0
-    again = calibrate_boiling(sky_folder(tmp_path / "sky2", first["probe_rate_hz"][0]), tiny_system, tmp_path / "out2")
-    assert again["frozen_rate_hz"] == first["frozen_rate_hz"]  # the system's seed: the same frozen run
+    probe = first["runs"]["probe"]
+    read = [sum(r["cn2_fractions"][j] for r in first["runs"].values()) / 2 for j in range(2)]
+    again = calibrate_sky(sky_folder(tmp_path / "sky2", probe["boiling_rate_hz"], read), tiny_system, tmp_path / "out2")
+    assert again["runs"]["frozen"] == first["runs"]["frozen"]  # the system's seed: the same frozen run
     assert again["boiling_rate_hz"] == pytest.approx(1.2, abs=2 * again["boiling_rate_sd_hz"])
+    # its probe boils at 0.8/s, not 1.2/s, and reads the shares 0.009 apart: given back within 0.01
+    # (measured 0.604, 0.396)
+    assert again["cn2_fractions"]["corrected"] == pytest.approx([0.6, 0.4], abs=0.01)
+    assert again["cn2_fractions"]["corrected"] != first["cn2_fractions"]["corrected"]
+    assert first["r0_m"]["corrected"] == pytest.approx(0.15, rel=0.15)
     text = (tmp_path / "out" / "atmosphere.toml").read_text()
     assert f"boiling_time_s = {first['boiling_time_s']}" in text
     from e2e.config.base import read_toml
 
-    assert read_toml(tmp_path / "out" / "atmosphere.toml")["atmosphere"]["boiling_time_s"] == pytest.approx(
-        first["boiling_time_s"], abs=1e-3)
+    atmosphere = read_toml(tmp_path / "out2" / "atmosphere.toml")["atmosphere"]
+    assert atmosphere["boiling_time_s"] == pytest.approx(again["boiling_time_s"], abs=1e-3)
+    assert [lay["cn2_fraction"] for lay in atmosphere["layers"]] == pytest.approx(again["cn2_fractions"]["corrected"],
+                                                                                 abs=1e-4)
+    assert atmosphere["r0_m"] == again["r0_m"]["corrected"]
 
 
 @pytest.mark.parametrize("damage, message", [
