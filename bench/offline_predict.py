@@ -220,13 +220,16 @@ def layers(args) -> dict:
 
 
 RESIM_RUNS = ("calibrated", "boiling_68_lo", "boiling_68_hi", "pol_reading", "true_boiling")
+COPY_SEED_OFFSET = 2
+"""The copies are re-run with the original's seed plus this: a realisation independent of the
+original's and of pwfc sky-loop's runs (``e2e.sky_loop.SEED_OFFSET``), as a night's copy is."""
 
 
 def resim(args) -> dict:
     """The loop from telemetry to a simulated sky, closed: the quickstart's sky (its first replica)
     run for ``--seconds`` s as an AOT file (kept in, and reused from, ``--keep``); ``pwfc sky`` on
     it, and ``pwfc sky-loop`` through the quickstart's system (two more runs); the quickstart
-    re-run (the same seed) with ``--runs`` of these skies: the calibrated ``[atmosphere]``
+    re-run (``COPY_SEED_OFFSET``: a sky of its own) with ``--runs`` of these skies: the calibrated ``[atmosphere]``
     (``calibrated``), the same at each end of its boiling time's 68 % interval (``boiling_68_lo``,
     ``boiling_68_hi``: what the estimate's sampling noise does to the gain), ``pwfc sky``'s own
     (``pol_reading``), and the calibrated one at the original's boiling (``true_boiling``); ``pwfc
@@ -265,7 +268,8 @@ def resim(args) -> dict:
         for name in args.runs:
             path = tmp / f"{name}.fits"
             atmosphere = {**kept, **skies[name]}
-            e2e.simulate(config_from_dict({**data, "atmosphere": atmosphere}), args.seconds).telemetry.write(path)
+            copy = {**data, "seed": data["seed"] + COPY_SEED_OFFSET, "atmosphere": atmosphere}
+            e2e.simulate(config_from_dict(copy), args.seconds).telemetry.write(path)
             out[name] = {"atmosphere": atmosphere, **_offline_gain(path, qs)}
         out["true_atmosphere"] = {"layers": true_layers(cfg),
                                   "r0_m": cfg.atmosphere.r0_m, "boiling_time_s": cfg.atmosphere.boiling_time_s,

@@ -12,8 +12,8 @@ belongs to the sky, and neither can be read from the telemetry alone. The layers
 r0 are read through the same loop, with biases of their own (the ground layer's share 0.32 for
 0.40).
 
-So the measured sky is simulated through the system twice, ``seconds`` each, with the system's
-seed: as pure frozen flow (its boiling reading is ``a``) and boiling at ``PROBE_FACTOR`` times
+So the measured sky is simulated through the system twice, ``seconds`` each, with a seed of its
+own (``SEED_OFFSET``): as pure frozen flow (its boiling reading is ``a``) and boiling at ``PROBE_FACTOR`` times
 the POL's reading (the second point of the line). Each run is read as the telemetry was, its
 winds given (:func:`pipelines.sky_estimate.given_layers`). The sky's boiling rate is then
 ``(measured - a) / b``, with a first-order 68 % interval from the three readings' jackknife sds
@@ -33,8 +33,13 @@ from .config.base import ConfigError
 
 PROBE_FACTOR = 2.0
 """The second calibration run boils at this many times the POL's reading: near where the sky's
-rate lies when the loop's slope is about 1/2 (0.485 on the quickstart's system), so that the
+rate lies when the loop's slope is about 1/2 (0.49 on the quickstart's system), so that the
 line is measured where it is used (choice; the line is straight from 0 to 3.3/s, measured)."""
+
+SEED_OFFSET = 1
+"""The calibration runs draw their sky with the system's seed plus this: a realisation
+independent of the telemetry's where the telemetry is the simulator's own (same seed, the same
+screens), so that the bias removed is the estimator's, not one realisation's (choice)."""
 
 
 def _read_sky(sky: Path) -> tuple[dict, dict]:
@@ -67,9 +72,9 @@ def system_config(config: str | Path):
     return load_campaign(config).datasets[0].config if "dataset" in read_toml(config) else load_config(config)
 
 
-def _copy_config(system, measured: dict, **atmosphere):
+def _copy_config(system, measured: dict, seed: int | None = None, **atmosphere):
     """The system's config with the measured ``[atmosphere]`` (the system's own evolution
-    settings kept) and ``atmosphere`` on top, validated."""
+    settings kept) and ``atmosphere`` on top, and ``seed`` (default the system's), validated."""
     from .config import config_from_dict
 
     data = system.model_dump(exclude_none=True)
@@ -77,6 +82,8 @@ def _copy_config(system, measured: dict, **atmosphere):
             if k not in ("profile", "wind_direction_deg", "r0_m", "layers", "wind_speed_scale", "outer_scale_m",
                          "boiling_time_s", "frozen_fraction")}
     measured = {k: v for k, v in measured.items() if k not in ("boiling_time_s", "frozen_fraction")}
+    if seed is not None:
+        data["seed"] = seed
     return config_from_dict({**data, "atmosphere": {**kept, **measured, **atmosphere}}, "the measured sky")
 
 
@@ -168,9 +175,13 @@ def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds:
                           f"({4 * 2048 / system.wfs.frame_rate_hz:g} s at {system.wfs.frame_rate_hz:g} Hz).")
     rate_m = (record["boiling_rate_hz"], record["boiling_rate_sd_hz"])
     probe_rate = PROBE_FACTOR * max(rate_m[0], NO_BOILING_RATE_HZ)
-    runs = {"frozen": _copy_config(system, measured, frozen_fraction=1.0),
-            "probe": _copy_config(system, measured, boiling_time_s=1.0 / probe_rate)}
+    seed = system.seed + SEED_OFFSET
+    runs = {"frozen": _copy_config(system, measured, seed, frozen_fraction=1.0),
+            "probe": _copy_config(system, measured, seed, boiling_time_s=1.0 / probe_rate)}
     layers = measured.get("layers", [])
+    if len(layers) != len(record["layers"]):
+        raise ConfigError(f"{sky / 'atmosphere.toml'} has {len(layers)} layers and sky.json {len(record['layers'])}: "
+                          "give the folder as pwfc sky wrote it.")
     winds = [(lay["speed_mps"] * np.cos(np.radians(lay["direction_deg"])),
               lay["speed_mps"] * np.sin(np.radians(lay["direction_deg"]))) for lay in layers]
     folder = OutputFolder(out, "sky-loop", overwrite=overwrite, labels=_labels or API)
@@ -180,8 +191,8 @@ def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds:
         for name, cfg in runs.items():
             simulate(cfg, seconds, slopes=True).write_aot(Path(tmp) / f"{name}.fits")
             readings[name] = given_layers(Path(tmp) / f"{name}.fits", winds, record["outer_scale_m"])
-    result = {"sky": str(sky), "config": str(config), "seconds": seconds, "probe_boiling_rate_hz": probe_rate,
-              "runs": readings, **_boiling(rate_m, readings, probe_rate)}
+    result = {"sky": str(sky), "config": str(config), "seconds": seconds, "seed": seed,
+              "probe_boiling_rate_hz": probe_rate, "runs": readings, **_boiling(rate_m, readings, probe_rate)}
     given = [lay["cn2_fraction"] for lay in layers]
     result["cn2_fractions"] = {"measured": [lay["cn2_fraction"] for lay in record["layers"]], "given": given,
                                "corrected": corrected_shares([lay["cn2_fraction"] for lay in record["layers"]], given,

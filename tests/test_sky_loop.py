@@ -70,22 +70,23 @@ def tiny_system(tmp_path_factory):
 
 def test_the_runs_own_readings_are_given_back(tmp_path, tiny_system):
     """The tiny system: a POL reading 0.6/s puts the probe at 1.2/s. A second sky whose POL reads
-    what that probe read is measured against a new line (its probe at twice the reading, 0.8/s)
-    and must be given back as 1.2/s: the loop's line is straight (measured: slope 0.372 at 1.2/s,
-    0.359 at 0.8/s; 1.243/s given back, within the 0.096/s of its sd). A sky whose shares read
-    what the runs read back is given the runs' own shares, and its atmosphere.toml holds them."""
-    from e2e.sky_loop import calibrate_sky
+    what that probe read is measured against a new line (its probe at twice the reading, 0.96/s)
+    and must be given back as 1.2/s: the loop's line is straight (measured: slope 0.425 at
+    1.2/s, 0.422 at 0.96/s; 1.208/s given back, its sd 0.12/s). A sky whose shares read what the
+    runs read back is given the runs' own shares, and its atmosphere.toml holds them."""
+    from e2e.sky_loop import calibrate_sky, system_config
 
     first = calibrate_sky(sky_folder(tmp_path / "sky", 0.6), tiny_system, tmp_path / "out")
+    assert first["seed"] == system_config(tiny_system).seed + 1  # a sky of its own, not the telemetry's
     assert first["probe_boiling_rate_hz"] == pytest.approx(1.2)
     assert first["slope"] > 0
     probe = first["runs"]["probe"]
     read = [sum(r["cn2_fractions"][j] for r in first["runs"].values()) / 2 for j in range(2)]
     again = calibrate_sky(sky_folder(tmp_path / "sky2", probe["boiling_rate_hz"], read), tiny_system, tmp_path / "out2")
-    assert again["runs"]["frozen"] == first["runs"]["frozen"]  # the system's seed: the same frozen run
+    assert again["runs"]["frozen"] == first["runs"]["frozen"]  # the same seed: the same frozen run
     assert again["boiling_rate_hz"] == pytest.approx(1.2, abs=2 * again["boiling_rate_sd_hz"])
-    # its probe boils at 0.8/s, not 1.2/s, and reads the shares 0.009 apart: given back within 0.01
-    # (measured 0.604, 0.396)
+    # its probe boils at 0.96/s, not 1.2/s, and reads the shares 0.005 apart: given back within
+    # 0.01 (measured 0.6025, 0.3975)
     assert again["cn2_fractions"]["corrected"] == pytest.approx([0.6, 0.4], abs=0.01)
     assert again["cn2_fractions"]["corrected"] != first["cn2_fractions"]["corrected"]
     assert first["r0_m"]["corrected"] == pytest.approx(0.15, rel=0.15)
