@@ -10,7 +10,7 @@ pyramid's optical gain, below 1 in closed loop, and the rest of it is the DM's o
 so it looks less rough than the sky; ``a`` is what the loop's own errors add. Neither number
 belongs to the sky, and neither can be read from the telemetry alone. The layers' Cn2 shares and
 r0 are read through the same loop, with biases of their own (the ground layer's share 0.32 for
-0.40).
+0.40; docs/SCIENCE.md).
 
 So the measured sky is simulated through the system twice, ``seconds`` each, with a seed of its
 own (``SEED_OFFSET``): as pure frozen flow (its boiling reading is ``a``) and boiling at ``PROBE_FACTOR`` times
