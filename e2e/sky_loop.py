@@ -52,9 +52,14 @@ def _read_sky(sky: Path) -> tuple[dict, dict]:
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{record} cannot be read as pwfc sky's record ({exc.__class__.__name__}): give the folder "
                           "pwfc sky wrote.") from None
-    if not isinstance(data, dict) or "boiling_rate_hz" not in data or "frame_rate_hz" not in data:
-        raise ConfigError(f"{record} has no boiling_rate_hz: it was not written by this version of pwfc sky "
-                          "(run pwfc sky again).")
+    needed = ("boiling_rate_hz", "boiling_rate_sd_hz", "frame_rate_hz", "frames", "layers", "outer_scale_m")
+    if not isinstance(data, dict) or any(key not in data for key in needed):
+        raise ConfigError(f"{record} has no boiling_rate_hz (or another of {', '.join(needed)}): it was not written "
+                          "by this version of pwfc sky (run pwfc sky again).")
+    if not (isinstance(data["layers"], list) and all(isinstance(x, (int, float)) and x > 0 for x in
+                                                     (data["frames"], data["frame_rate_hz"], data["outer_scale_m"]))):
+        raise ConfigError(f"{record} is damaged: its layers, frames, frame_rate_hz or outer_scale_m are not what pwfc "
+                          "sky writes (run pwfc sky again).")
     if data["boiling_rate_hz"] is None:
         raise ConfigError(f"{record} holds no boiling rate ({data.get('boiling_note', '')}): there is nothing to "
                           "calibrate.")
@@ -175,7 +180,7 @@ def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds:
                           f"({4 * 2048 / system.wfs.frame_rate_hz:g} s at {system.wfs.frame_rate_hz:g} Hz).")
     rate_m = (record["boiling_rate_hz"], record["boiling_rate_sd_hz"])
     probe_rate = PROBE_FACTOR * max(rate_m[0], NO_BOILING_RATE_HZ)
-    seed = system.seed + SEED_OFFSET
+    seed = (system.seed + SEED_OFFSET) % 2 ** 63
     runs = {"frozen": _copy_config(system, measured, seed, frozen_fraction=1.0),
             "probe": _copy_config(system, measured, seed, boiling_time_s=1.0 / probe_rate)}
     layers = measured.get("layers", [])

@@ -105,6 +105,7 @@ def test_the_runs_own_readings_are_given_back(tmp_path, tiny_system):
     ("no_record", "cannot be read as pwfc sky's record"),
     ("old_record", "has no boiling_rate_hz"),
     ("no_toml", "atmosphere.toml does not exist"),
+    ("damaged", "is damaged"),
     ("short", "too short"),
 ])
 def test_bad_inputs_are_one_sentence_and_no_folder(tmp_path, tiny_system, capsys, damage, message):
@@ -114,6 +115,9 @@ def test_bad_inputs_are_one_sentence_and_no_folder(tmp_path, tiny_system, capsys
         (sky / "sky.json").write_text("{not json")
     elif damage == "old_record":
         (sky / "sky.json").write_text(json.dumps({"frame_rate_hz": 1000.0}))
+    elif damage == "damaged":
+        record = json.loads((sky / "sky.json").read_text())
+        (sky / "sky.json").write_text(json.dumps({**record, "frames": "many"}))
     elif damage == "no_toml":
         (sky / "atmosphere.toml").unlink()
     else:
