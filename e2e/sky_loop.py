@@ -5,9 +5,9 @@ for a known sky, found by running the sky that ``pwfc sky`` measured through tha
 functions (:mod:`pipelines.boiling`). At the actuators that is the sky's own rate; through a
 pyramid's closed loop it is not: on the quickstart's system the POL reads ``a + b r`` for a sky
 boiling at rate ``r``, a line (a = 0.071/s, b = 0.487, measured at r = 0, 0.33, 1 and 3.3/s:
-docs/SCIENCE.md, "What telemetry says"). The POL passes the turbulence's increments at the
-pyramid's optical gain, below 1 in closed loop, and the rest of it is the DM's own smooth past,
-so it looks less rough than the sky; ``a`` is what the loop's own errors add. Neither number
+docs/SCIENCE.md, "What telemetry says"): it looks less rough than the sky, likely because it
+passes the turbulence's increments at the pyramid's optical gain, below 1 in closed loop, the
+rest of it the DM's own smooth past (not isolated); ``a`` is what the loop's own errors add. Neither number
 belongs to the sky, and neither can be read from the telemetry alone. The layers' Cn2 shares and
 r0 are read through the same loop, with biases of their own (the ground layer's share 0.32 for
 0.40; docs/SCIENCE.md).

@@ -23,9 +23,9 @@ least accurate, the weight, and fails: measured on the simulator's skies).
 It needs no model of the layers: no wind, no share, no crossing of the taper. On the quickstart's
 sky sampled at the actuators (tests/test_boiling.py) it reads 0.3, 1 and 3 s as 0.28, 1.02 and
 3.5 s, and pure frozen flow as a rate of 1 / (200 s). Through a pyramid's closed loop the POL
-shows less roughness than the sky has: its optical gain below 1 passes the turbulence's
-increments at that gain, and the rest of the POL is the DM's own smooth past (docs/SCIENCE.md,
-"What telemetry says").
+shows half the roughness the sky has, likely because its optical gain below 1 passes the
+turbulence's increments at that gain and the rest of the POL is the DM's own smooth past
+(docs/SCIENCE.md, "What telemetry says"; ``pwfc sky-loop`` calibrates it).
 """
 from __future__ import annotations
 
