@@ -58,7 +58,7 @@ def loop_run(path: Path, cfg, seconds: float) -> Path:
 
 def through_loop(keep: Path, seconds: float) -> dict:
     from e2e.config.campaign import load_campaign
-    from e2e.sky_loop import _copy_config, line_through
+    from e2e.sky_loop import copy_config, line_through
     from pipelines.sky_estimate import given_layers, measure_sky
 
     def pol_boiling_rate(path):
@@ -79,8 +79,8 @@ def through_loop(keep: Path, seconds: float) -> dict:
     measured = {"profile": "custom", "r0_m": sky.r0_m,
                 "layers": [{k: lay[k] for k in ("cn2_fraction", "speed_mps", "direction_deg")} for lay in sky.layers]}
     m = (sky.boiling_rate_hz, sky.boiling_rate_sd_hz)
-    frozen = pol_boiling_rate(loop_run(keep / "cfz.fits", _copy_config(cfg, measured, frozen_fraction=1.0), seconds))
-    probe = pol_boiling_rate(loop_run(keep / "c18.fits", _copy_config(cfg, measured, boiling_time_s=1 / m[0]), seconds))
+    frozen = pol_boiling_rate(loop_run(keep / "cfz.fits", copy_config(cfg, measured, frozen_fraction=1.0), seconds))
+    probe = pol_boiling_rate(loop_run(keep / "c18.fits", copy_config(cfg, measured, boiling_time_s=1 / m[0]), seconds))
     rate, sd = line_through(m, frozen, probe, m[0])
     out["calibrated_1s"] = {"layers": measured["layers"], "measured_hz": m, "copy_frozen_hz": frozen, "copy_probe_hz": probe,
                             "probe_boiling_rate_hz": m[0], "rate_hz": rate, "sd_hz": sd,

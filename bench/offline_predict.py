@@ -238,6 +238,7 @@ def resim(args) -> dict:
     from e2e.config import config_from_dict
     from e2e.config.base import read_toml
     from e2e.config.campaign import load_campaign
+    from e2e.sky_loop import MEASURED_KEYS
     from pipelines.sky_estimate import measure_sky
 
     qs = ROOT / "configs" / "quickstart.toml"
@@ -255,9 +256,7 @@ def resim(args) -> dict:
         out["sky_seconds"] = time.perf_counter() - t0
         measured = read_toml(tmp / "sky" / "atmosphere.toml")["atmosphere"]
         data = cfg.model_dump(exclude_none=True)
-        kept = {k: v for k, v in data["atmosphere"].items()
-                if k not in ("profile", "wind_direction_deg", "r0_m", "layers", "wind_speed_scale", "outer_scale_m",
-                             "boiling_time_s", "frozen_fraction")}
+        kept = {k: v for k, v in data["atmosphere"].items() if k not in MEASURED_KEYS}
         out["sky_loop"] = e2e.calibrate_sky(tmp / "sky", qs, tmp / "sky_loop", args.seconds)
         calibrated = read_toml(tmp / "sky_loop" / "atmosphere.toml")["atmosphere"]
         lo, hi = out["sky_loop"]["boiling_time_68_s"]

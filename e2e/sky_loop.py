@@ -42,6 +42,12 @@ independent of the telemetry's where the telemetry is the simulator's own (same 
 screens), so that the bias removed is the estimator's, not one realisation's (choice)."""
 
 
+MEASURED_KEYS = ("profile", "wind_direction_deg", "r0_m", "layers", "wind_speed_scale", "outer_scale_m",
+                 "boiling_time_s", "frozen_fraction")
+"""The ``[atmosphere]`` keys that describe the sky, which the measured sky replaces; the system's
+others (its evolution model, ...) are kept."""
+
+
 def _read_sky(sky: Path) -> tuple[dict, dict]:
     """(sky.json, atmosphere.toml's ``[atmosphere]``) of a ``pwfc sky`` folder, checked."""
     from .config.base import read_toml
@@ -77,15 +83,13 @@ def system_config(config: str | Path):
     return load_campaign(config).datasets[0].config if "dataset" in read_toml(config) else load_config(config)
 
 
-def _copy_config(system, measured: dict, seed: int | None = None, **atmosphere):
+def copy_config(system, measured: dict, seed: int | None = None, **atmosphere):
     """The system's config with the measured ``[atmosphere]`` (the system's own evolution
     settings kept) and ``atmosphere`` on top, and ``seed`` (default the system's), validated."""
     from .config import config_from_dict
 
     data = system.model_dump(exclude_none=True)
-    kept = {k: v for k, v in data["atmosphere"].items()
-            if k not in ("profile", "wind_direction_deg", "r0_m", "layers", "wind_speed_scale", "outer_scale_m",
-                         "boiling_time_s", "frozen_fraction")}
+    kept = {k: v for k, v in data["atmosphere"].items() if k not in MEASURED_KEYS}
     measured = {k: v for k, v in measured.items() if k not in ("boiling_time_s", "frozen_fraction")}
     if seed is not None:
         data["seed"] = seed
@@ -181,8 +185,8 @@ def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds:
     rate_m = (record["boiling_rate_hz"], record["boiling_rate_sd_hz"])
     probe_rate = PROBE_FACTOR * max(rate_m[0], NO_BOILING_RATE_HZ)
     seed = (system.seed + SEED_OFFSET) % 2 ** 63
-    runs = {"frozen": _copy_config(system, measured, seed, frozen_fraction=1.0),
-            "probe": _copy_config(system, measured, seed, boiling_time_s=1.0 / probe_rate)}
+    runs = {"frozen": copy_config(system, measured, seed, frozen_fraction=1.0),
+            "probe": copy_config(system, measured, seed, boiling_time_s=1.0 / probe_rate)}
     layers = measured.get("layers", [])
     if len(layers) != len(record["layers"]):
         raise ConfigError(f"{sky / 'atmosphere.toml'} has {len(layers)} layers and sky.json {len(record['layers'])}: "
@@ -198,10 +202,10 @@ def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds:
             readings[name] = given_layers(Path(tmp) / f"{name}.fits", winds, record["outer_scale_m"])
     result = {"sky": str(sky), "config": str(config), "seconds": seconds, "seed": seed,
               "probe_boiling_rate_hz": probe_rate, "runs": readings, **_boiling(rate_m, readings, probe_rate)}
+    shares = [lay["cn2_fraction"] for lay in record["layers"]]
     given = [lay["cn2_fraction"] for lay in layers]
-    result["cn2_fractions"] = {"measured": [lay["cn2_fraction"] for lay in record["layers"]], "given": given,
-                               "corrected": corrected_shares([lay["cn2_fraction"] for lay in record["layers"]], given,
-                                                             [r["cn2_fractions"] for r in readings.values()])}
+    result["cn2_fractions"] = {"measured": shares, "given": given,
+                               "corrected": corrected_shares(shares, given, [r["cn2_fractions"] for r in readings.values()])}
     r0_read = [r["r0_m"] for r in readings.values()]
     result["r0_m"] = {"measured": record.get("r0_m"), "given": measured.get("r0_m")}
     if None not in (record.get("r0_m"), measured.get("r0_m"), *r0_read) and not isinstance(measured["r0_m"], list):
@@ -215,12 +219,12 @@ def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds:
 
 def _boiling(measured: tuple[float, float], readings: dict, probe_rate_hz: float) -> dict:
     """The boiling part of ``sky_loop.json``: the line through the two runs' readings, inverted."""
-    from pipelines.sky_estimate import NO_BOILING_RATE_HZ
+    from pipelines.sky_estimate import boiling_time
 
     frozen = (readings["frozen"]["boiling_rate_hz"], readings["frozen"]["boiling_rate_sd_hz"])
     probe = (readings["probe"]["boiling_rate_hz"], readings["probe"]["boiling_rate_sd_hz"])
     rate, sd = line_through(measured, frozen, probe, probe_rate_hz)
-    to_time = lambda r: None if r < NO_BOILING_RATE_HZ else round(1.0 / r, 3)
     return {"measured_rate_hz": list(measured), "offset_hz": frozen[0], "slope": (probe[0] - frozen[0]) / probe_rate_hz,
             "boiling_rate_hz": rate, "boiling_rate_sd_hz": sd,
-            "boiling_time_s": to_time(rate), "boiling_time_68_s": [to_time(rate + sd), to_time(rate - sd)]}
+            "boiling_time_s": boiling_time(rate),
+            "boiling_time_68_s": [boiling_time(rate + sd), boiling_time(rate - sd)]}

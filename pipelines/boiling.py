@@ -84,7 +84,9 @@ def boiling_rate(coefficients: np.ndarray, frame_rate_hz: float, moment: np.ndar
                  blocks: int = BLOCKS) -> tuple[float, float]:
     """(rate 1/s, its jackknife sd) of the mode coefficients (frames x modes, complex) sampled
     at ``frame_rate_hz``: :func:`rate_from` on the pooled blocks, and on each block left out."""
-    lags = np.unique(np.maximum(1, np.rint(np.asarray(ROUGHNESS_LAGS_S) * frame_rate_hz).astype(int)))
+    from .layer_model import lags_in_frames
+
+    lags = lags_in_frames(ROUGHNESS_LAGS_S, frame_rate_hz)
     if len(lags) < MIN_LAGS:
         raise ValueError(f"{frame_rate_hz:g} Hz gives {len(lags)} lags within {ROUGHNESS_LAGS_S[-1] * 1e3:g} ms; "
                          f"the boiling fit needs {MIN_LAGS}")

@@ -146,17 +146,12 @@ def mode_coefficients(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across
     return mode_series(remove_tilt(pol, actuator_ij), actuator_ij, actuators_across, pitch_m)[2].astype(np.complex128)
 
 
-def mode_correlations(coefficients: np.ndarray, lags_frames, blocks: int = 1) -> np.ndarray:
-    """(blocks, lags, modes) complex: ``R_m(tau) / R_m(0)`` of the mode coefficients
-    (:func:`mode_coefficients`) over each of ``blocks`` equal stretches of the record."""
+def mode_correlations(coefficients: np.ndarray, lags_frames) -> np.ndarray:
+    """(lags, modes) complex: ``R_m(tau) / R_m(0)`` of the mode coefficients
+    (:func:`mode_coefficients`) over the record."""
     c = coefficients
-    edges = np.linspace(0, len(c), blocks + 1).astype(int)
-    out = []
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        b = c[lo:hi]
-        power = np.mean(np.abs(b) ** 2, axis=0)
-        out.append([np.mean(b[lag:] * np.conj(b[:-lag]), axis=0) / power for lag in lags_frames])
-    return np.array(out)
+    power = np.mean(np.abs(c) ** 2, axis=0)
+    return np.array([np.mean(c[lag:] * np.conj(c[:-lag]), axis=0) / power for lag in lags_frames])
 
 
 def _stacked(columns, data):

@@ -170,19 +170,26 @@ def given_layers(telemetry, winds_mps, outer_scale_m: float = 20.0) -> dict:
     series, ij = sky_series(pol)
     model = LayerModel(ij, pol.actuators_across, pol.pitch_m, outer_scale_m)
     coefficients = mode_coefficients(series, ij, pol.actuators_across, pol.pitch_m)
-    rate, sd = boiling_rate(coefficients, pol.frame_rate_hz, k_moment(model.weights, model.kx_fine, model.ky_fine,
-                                                                      pol.pitch_m), _blocks(coefficients, pol))
+    rate, sd = _boiling_of(coefficients, model, pol)
     lags = lags_in_frames(FRACTION_LAGS_S, pol.frame_rate_hz)
-    shares = layer_shares(model, mode_correlations(coefficients, lags)[0], lags / pol.frame_rate_hz,
+    shares = layer_shares(model, mode_correlations(coefficients, lags), lags / pol.frame_rate_hz,
                           [np.asarray(v, dtype=float) for v in winds_mps]) if len(winds_mps) else np.zeros(0)
     r0 = modal_r0(pol.pol_m, pol.basis, outer_scale_m)[0] if pol.basis is not None else None
     return {"boiling_rate_hz": rate, "boiling_rate_sd_hz": sd,
             "cn2_fractions": (shares / (shares.sum() or 1.0)).tolist(), "r0_m": r0}
 
 
-def _blocks(coefficients: np.ndarray, pol) -> int:
-    """The jackknife's blocks: one per second of record, 2 to ``BLOCKS``."""
-    return int(np.clip(len(coefficients) / pol.frame_rate_hz, 2, BLOCKS))
+def _boiling_of(coefficients: np.ndarray, model: LayerModel, pol) -> tuple[float, float]:
+    """(rate 1/s, its jackknife sd) of :func:`pipelines.boiling.boiling_rate`, over blocks of a
+    second (2 to ``BLOCKS``)."""
+    moment = k_moment(model.weights, model.kx_fine, model.ky_fine, pol.pitch_m)
+    blocks = int(np.clip(len(coefficients) / pol.frame_rate_hz, 2, BLOCKS))
+    return boiling_rate(coefficients, pol.frame_rate_hz, moment, blocks)
+
+
+def boiling_time(rate_hz: float) -> float | None:
+    """The boiling time (s, to 1 ms) of a rate (1/s); None below ``NO_BOILING_RATE_HZ``."""
+    return None if rate_hz < NO_BOILING_RATE_HZ else round(1.0 / rate_hz, 3)
 
 
 def _model_layers(coefficients: np.ndarray, model: LayerModel, rate_hz: float, found: list[dict]) -> list[dict]:
@@ -190,7 +197,7 @@ def _model_layers(coefficients: np.ndarray, model: LayerModel, rate_hz: float, f
     correlations against :class:`pipelines.layer_model.LayerModel`'s (module docstring)."""
     sets = {name: lags_in_frames(lags, rate_hz) for name, lags in (("refine", REFINE_LAGS_S), ("shares", FRACTION_LAGS_S))}
     every = np.unique(np.concatenate(list(sets.values())))
-    corr = mode_correlations(coefficients, every)[0]
+    corr = mode_correlations(coefficients, every)
     rows = {name: np.searchsorted(every, lags) for name, lags in sets.items()}
     seconds = {name: lags / rate_hz for name, lags in sets.items()}
     winds = refine_winds(model, corr[rows["refine"]], seconds["refine"], [(x["vx_mps"], x["vy_mps"]) for x in found])
@@ -209,19 +216,17 @@ def _model_layers(coefficients: np.ndarray, model: LayerModel, rate_hz: float, f
 
 
 def _measure_boiling(est: SkyEstimate, coefficients: np.ndarray, model: LayerModel, pol) -> None:
-    """The boiling time and its 68 % interval (:func:`pipelines.boiling.boiling_rate`: the rate and
-    its jackknife sd, over blocks of a second); a rate below ``NO_BOILING_RATE_HZ`` (or an
-    interval reaching it) leaves the time (or the interval's end) unbounded: None."""
-    moment = k_moment(model.weights, model.kx_fine, model.ky_fine, pol.pitch_m)
+    """The boiling time and its 68 % interval (:func:`_boiling_of`: the rate and its jackknife sd);
+    a rate below ``NO_BOILING_RATE_HZ`` (or an interval reaching it) leaves the time (or the
+    interval's end) unbounded: None."""
     try:
-        rate_hz, sd_hz = boiling_rate(coefficients, pol.frame_rate_hz, moment, _blocks(coefficients, pol))
+        rate_hz, sd_hz = _boiling_of(coefficients, model, pol)
     except ValueError as err:
         est.boiling_note = f"not measured: {err}"
         return
-    to_time = lambda r: None if r < NO_BOILING_RATE_HZ else round(1.0 / r, 3)
     est.boiling_rate_hz, est.boiling_rate_sd_hz = round(rate_hz, 5), round(sd_hz, 5)
-    est.boiling_time_s = to_time(rate_hz)
-    est.boiling_time_68_s = [to_time(rate_hz + sd_hz), to_time(rate_hz - sd_hz)]
+    est.boiling_time_s = boiling_time(rate_hz)
+    est.boiling_time_68_s = [boiling_time(rate_hz + sd_hz), boiling_time(rate_hz - sd_hz)]
     est.boiling_note = ("decorrelation time at the DM's cutoff, tau_k = tau_c (|k| / k_c)^(-2/3), from the term linear "
                         "in the lag of the modes' structure functions at 1-8 ms (translation is smooth in time, "
                         "boiling is not); None: no boiling measured. Through a pyramid's loop it is the POL's "

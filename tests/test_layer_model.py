@@ -46,7 +46,7 @@ def lags(name: str) -> np.ndarray:
 
 
 def correlations(sky, name: str) -> np.ndarray:
-    return lm.mode_correlations(lm.mode_coefficients(sky, IJ, N, PITCH), lags(name))[0]
+    return lm.mode_correlations(lm.mode_coefficients(sky, IJ, N, PITCH), lags(name))
 
 
 def true_layer(v, tolerance_mps: float, tolerance_deg: float):
