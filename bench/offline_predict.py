@@ -227,8 +227,10 @@ original's and of pwfc sky-loop's runs (``e2e.sky_loop.SEED_OFFSET``), as a nigh
 
 def resim(args) -> dict:
     """The loop from telemetry to a simulated sky, closed: the quickstart's sky (its first replica)
-    run for ``--seconds`` s as an AOT file (kept in, and reused from, ``--keep``); ``pwfc sky`` on
-    it, and ``pwfc sky-loop`` through the quickstart's system (two more runs); the quickstart
+    run for ``--seconds`` s as an AOT file (kept in, and reused from, ``--keep``; its boiling
+    ``--boiling-time-s``); ``pwfc sky`` on
+    it, and ``pwfc sky-loop`` through the quickstart's system (two runs a round; given the
+    telemetry, so searching it for missed layers, unless ``--no-search``); the quickstart
     re-run (``COPY_SEED_OFFSET``: a sky of its own) with ``--runs`` of these skies: the calibrated ``[atmosphere]``
     (``calibrated``), the same at each end of its boiling time's 68 % interval (``boiling_68_lo``,
     ``boiling_68_hi``: what the estimate's sampling noise does to the gain), ``pwfc sky``'s own
@@ -246,7 +248,11 @@ def resim(args) -> dict:
     keep = Path(args.keep) if args.keep else Path(tempfile.mkdtemp())
     keep.mkdir(parents=True, exist_ok=True)
     cfg = load_campaign(qs).datasets[0].config
-    original = keep / "b1.fits"  # bench/boiling.py's name for the same run
+    if args.boiling_time_s is not None:
+        cfg = cfg.model_copy(update={"atmosphere": cfg.atmosphere.model_copy(
+            update={"boiling_time_s": args.boiling_time_s})})
+    original = keep / f"b{cfg.atmosphere.boiling_time_s:g}".replace(".", "")  # bench/boiling.py's names: b1, b03
+    original = original.with_name(original.name + ".fits")
     if not original.exists():
         e2e.simulate(cfg, args.seconds, slopes=True).write_aot(original)
     with tempfile.TemporaryDirectory() as tmp:
@@ -257,7 +263,8 @@ def resim(args) -> dict:
         measured = read_toml(tmp / "sky" / "atmosphere.toml")["atmosphere"]
         data = cfg.model_dump(exclude_none=True)
         kept = {k: v for k, v in data["atmosphere"].items() if k not in MEASURED_KEYS}
-        out["sky_loop"] = e2e.calibrate_sky(tmp / "sky", qs, tmp / "sky_loop", args.seconds)
+        out["sky_loop"] = e2e.calibrate_sky(tmp / "sky", qs, tmp / "sky_loop", args.seconds,
+                                            telemetry=None if args.no_search else original)
         calibrated = read_toml(tmp / "sky_loop" / "atmosphere.toml")["atmosphere"]
         lo, hi = out["sky_loop"]["boiling_time_68_s"]
         skies = {"calibrated": calibrated, "boiling_68_lo": {**calibrated, "boiling_time_s": lo},
@@ -322,6 +329,8 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=35.0)
     p.add_argument("--keep", default=None, help="folder of the original's AOT file (made if absent)")
     p.add_argument("--runs", nargs="+", choices=RESIM_RUNS, default=list(RESIM_RUNS))
+    p.add_argument("--boiling-time-s", type=float, default=None, help="the original's boiling (default the quickstart's)")
+    p.add_argument("--no-search", action="store_true", help="sky-loop without the search for missed layers")
     p = sub.add_parser("seeds")
     p.add_argument("--seconds", type=float, default=35.0)
     p.add_argument("--seeds", type=int, default=3)

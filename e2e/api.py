@@ -433,10 +433,14 @@ def predict(telemetry: str | Path, out: str | Path | None = None, config: str | 
 
 
 def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds: float | None = None,
-                  overwrite: bool = False, _labels: dict | None = None) -> dict:
+                  overwrite: bool = False, telemetry: str | Path | None = None, frame_rate_hz: float | None = None,
+                  actuators=None, units: str | None = None, _labels: dict | None = None) -> dict:
     """The sky ``pwfc sky`` measured (its boiling time, its layers' Cn2 shares, r0), calibrated
-    through the loop of ``config``, as ``pwfc sky-loop`` (:func:`e2e.sky_loop.calibrate_sky`,
-    whose docstring gives the parameters): returns ``sky_loop.json``."""
+    through the loop of ``config``, and with ``telemetry`` (the file ``pwfc sky`` read) the layers
+    it missed found against the calibration runs, as ``pwfc sky-loop``
+    (:func:`e2e.sky_loop.calibrate_sky`, whose docstring gives the parameters): returns
+    ``sky_loop.json``."""
     from .sky_loop import calibrate_sky as calibrate
 
-    return calibrate(sky, config, out, seconds, overwrite, _labels)
+    return calibrate(sky, config, out, seconds, overwrite=overwrite, telemetry=telemetry, frame_rate_hz=frame_rate_hz,
+                     actuators=actuators, units=units, _labels=_labels)

@@ -121,15 +121,21 @@ def cmd_sky_loop(args) -> int:
 
     from .sky_loop import calibrate_sky
 
-    r = calibrate_sky(args.sky, args.config, args.out, args.seconds, overwrite=args.overwrite, _labels=CLI)
+    r = calibrate_sky(args.sky, args.config, args.out, args.seconds, overwrite=args.overwrite,
+                      telemetry=args.telemetry, frame_rate_hz=args.frame_rate_hz, actuators=args.actuators,
+                      units=args.units, _labels=CLI)
     lo, hi = r["boiling_time_68_s"]
     span = f"[{lo if lo is not None else 'inf'}, {hi if hi is not None else 'none'}] s"
     shares = ", ".join(f"{x:.3f}" for x in r["cn2_fractions"]["corrected"])
     r0 = f"; r0 {r['r0_m']['corrected'] * 100:.1f} cm" if "corrected" in r["r0_m"] else ""
+    added = "".join(f"; added a layer missed by pwfc sky: {x['speed_mps']:.1f} m/s to {x['direction_deg']:.0f} deg "
+                    f"(score {x['score']:.1f} over {x['threshold']:.1f})" for x in r["added_layers"])
+    searched = (" Searched the telemetry for layers pwfc sky missed against the runs" + (added or ": none") + "."
+                if r["rounds"][0]["search"] is not None else "")
     print(f"The POL reads {r['measured_rate_hz'][0]:.3f}/s; through this loop a sky reads {r['offset_hz']:.3f}/s + "
           f"{r['slope']:.3f} x its rate; so the sky boils at {r['boiling_time_s'] or 'none'} s {span} (68 %). "
           f"Cn2 shares less their bias through the loop: {shares}{r0}. "
-          f"Wrote {args.out}/atmosphere.toml and sky_loop.json.")
+          f"{searched} Wrote {args.out}/atmosphere.toml and sky_loop.json.")
     return 0
 
 
@@ -199,7 +205,7 @@ def add_overwrite_argument(parser, command: str) -> None:
 
 
 def register(sub) -> None:
-    from pipelines.cli import add_pol_input_arguments
+    from pipelines.cli import add_plain_pol_options, add_pol_input_arguments
 
     p = sub.add_parser("validate", help="check a config; exit 0 if valid, 2 if not")
     add_config_arguments(p)
@@ -234,6 +240,9 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output folder: new, empty, or (with --overwrite) its own")
     p.add_argument("--seconds", type=float, default=None, help="each calibration run's length (s), default the "
                                                                  "telemetry's")
+    p.add_argument("--telemetry", default=None, help="the telemetry pwfc sky measured: searched for the layers pwfc "
+                                                     "sky missed against the runs, which are run again with them")
+    add_plain_pol_options(p)
     add_overwrite_argument(p, "sky-loop")
     p.set_defaults(func=cmd_sky_loop)
 

@@ -143,8 +143,16 @@ def corrected_shares(measured: list[float], given: list[float], read: list[list[
     return (shares / shares.sum()).tolist()
 
 
+MAX_ROUNDS = 3
+"""Rounds of calibration runs at most: a round whose search against the runs finds a missed layer
+is run again with it (its share and the others' calibrated by runs that hold it); the last round
+searches no more (choice: on the quickstart's sky, one layer is added in the first and none in the
+second)."""
+
+
 def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds: float | None = None,
-                  overwrite: bool = False, _labels: dict | None = None) -> dict:
+                  overwrite: bool = False, telemetry: str | Path | None = None, frame_rate_hz: float | None = None,
+                  actuators=None, units: str | None = None, _labels: dict | None = None) -> dict:
     """The sky ``pwfc sky`` measured, calibrated through ``config``'s loop, as ``pwfc sky-loop``
     (module docstring).
 
@@ -160,24 +168,38 @@ def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds:
         and ``sky_loop.json``.
     seconds : float, optional
         Each calibration run's length (s); default the telemetry's own (the same sampling noise).
+    telemetry : str or Path, optional
+        The telemetry ``pwfc sky`` measured (with ``frame_rate_hz``, ``actuators`` and ``units``
+        for a plain array, as :func:`pipelines.pol_input.read_pol`): with it, each round's runs
+        also serve to search it for the layers ``pwfc sky`` missed
+        (:mod:`pipelines.missed_layers`), and a round that finds one is run again with it
+        (``MAX_ROUNDS``). ``seconds`` is then the telemetry's own.
 
     Returns
     -------
     dict
-        ``sky_loop.json``: each run's readings; the boiling line's ``offset_hz`` and ``slope``;
-        ``boiling_time_s`` with ``boiling_time_68_s``; the layers' shares as measured, given to the
-        runs, read back and corrected (``cn2_fractions``); r0 likewise (``r0_m``).
+        ``sky_loop.json``: the last round's ``runs`` and readings; the boiling line's ``offset_hz``
+        and ``slope``; ``boiling_time_s`` with ``boiling_time_68_s``; the layers' shares as
+        measured, given to the runs, read back and corrected (``cn2_fractions``); r0 likewise
+        (``r0_m``); each round's layers, readings and search (``rounds``), and the layers added
+        (``added_layers``).
     """
     from pipelines.io import atomic_path, write_json
-    from pipelines.sky_estimate import NO_BOILING_RATE_HZ, given_layers
+    from pipelines.sky_estimate import NO_BOILING_RATE_HZ
     from pwfc_files.folders import API
 
-    from .api import simulate
     from .io import OutputFolder
 
     sky = Path(sky)
     record, measured = _read_sky(sky)
     system = system_config(config)
+    original = _read_original(telemetry, record, frame_rate_hz, actuators, units) if telemetry is not None else None
+    if original is not None and system.wfs.frame_rate_hz != record["frame_rate_hz"]:
+        raise ConfigError(f"the system of {config} runs at {system.wfs.frame_rate_hz:g} Hz and the telemetry at "
+                          f"{record['frame_rate_hz']:g} Hz: give the config of the system that recorded it.")
+    if original is not None and seconds is not None and round(seconds * record["frame_rate_hz"]) != record["frames"]:
+        raise ConfigError(f"--seconds {seconds:g} is not the telemetry's length ({record['frames']} frames): the "
+                          "search for missed layers compares runs as long as the telemetry.")
     seconds = float(seconds if seconds is not None else record["frames"] / record["frame_rate_hz"])
     if not (np.isfinite(seconds) and seconds * system.wfs.frame_rate_hz >= 4 * 2048):
         raise ConfigError(f"--seconds {seconds:g} is too short: the boiling fit reads at least {4 * 2048} frames "
@@ -185,36 +207,104 @@ def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds:
     rate_m = (record["boiling_rate_hz"], record["boiling_rate_sd_hz"])
     probe_rate = PROBE_FACTOR * max(rate_m[0], NO_BOILING_RATE_HZ)
     seed = (system.seed + SEED_OFFSET) % 2 ** 63
-    runs = {"frozen": copy_config(system, measured, seed, frozen_fraction=1.0),
-            "probe": copy_config(system, measured, seed, boiling_time_s=1.0 / probe_rate)}
     layers = measured.get("layers", [])
     if len(layers) != len(record["layers"]):
         raise ConfigError(f"{sky / 'atmosphere.toml'} has {len(layers)} layers and sky.json {len(record['layers'])}: "
                           "give the folder as pwfc sky wrote it.")
-    winds = [(lay["speed_mps"] * np.cos(np.radians(lay["direction_deg"])),
-              lay["speed_mps"] * np.sin(np.radians(lay["direction_deg"]))) for lay in layers]
     folder = OutputFolder(out, "sky-loop", overwrite=overwrite, labels=_labels or API)
     folder.check()
-    readings = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for name, cfg in runs.items():
-            simulate(cfg, seconds, slopes=True).write_aot(Path(tmp) / f"{name}.fits")
-            readings[name] = given_layers(Path(tmp) / f"{name}.fits", winds, record["outer_scale_m"])
-    result = {"sky": str(sky), "config": str(config), "seconds": seconds, "seed": seed,
-              "probe_boiling_rate_hz": probe_rate, "runs": readings, **_boiling(rate_m, readings, probe_rate)}
     shares = [lay["cn2_fraction"] for lay in record["layers"]]
-    given = [lay["cn2_fraction"] for lay in layers]
-    result["cn2_fractions"] = {"measured": shares, "given": given,
-                               "corrected": corrected_shares(shares, given, [r["cn2_fractions"] for r in readings.values()])}
-    r0_read = [r["r0_m"] for r in readings.values()]
+    rounds = _rounds(system, measured, shares, seed, probe_rate, seconds, original, record["outer_scale_m"])
+    last = rounds[-1]
+    result = {"sky": str(sky), "config": str(config), "seconds": seconds, "seed": seed,
+              "probe_boiling_rate_hz": probe_rate, "runs": last["runs"], **_boiling(rate_m, last["runs"], probe_rate)}
+    given = [lay["cn2_fraction"] for lay in last["layers"]]
+    result["cn2_fractions"] = {"measured": last["measured_shares"], "given": given,
+                               "corrected": corrected_shares(last["measured_shares"], given,
+                                                             [r["cn2_fractions"] for r in last["runs"].values()])}
+    r0_read = [r["r0_m"] for r in last["runs"].values()]
     result["r0_m"] = {"measured": record.get("r0_m"), "given": measured.get("r0_m")}
     if None not in (record.get("r0_m"), measured.get("r0_m"), *r0_read) and not isinstance(measured["r0_m"], list):
         result["r0_m"]["corrected"] = round(record["r0_m"] - (float(np.mean(r0_read)) - measured["r0_m"]), 4)
+    result["rounds"] = rounds
+    result["added_layers"] = [lay for r in rounds for lay in (r["search"] or {}).get("layers", [])]
     with folder.writing():
         write_json(folder.root / "sky_loop.json", result)
         with atomic_path(folder.root / "atmosphere.toml") as tmp:
-            Path(tmp).write_text(calibrated_toml(measured, result, sky / "atmosphere.toml", config))
+            Path(tmp).write_text(calibrated_toml({**measured, "layers": last["layers"]}, result,
+                                                 sky / "atmosphere.toml", config))
     return result
+
+
+def _read_original(telemetry, record: dict, frame_rate_hz, actuators, units):
+    """The telemetry ``pwfc sky`` measured, read and checked against its record (frames, rate)."""
+    from pipelines.pol_input import read_pol
+
+    pol = read_pol(telemetry, frame_rate_hz, actuators, units, min_frames=4 * 2048)
+    if pol.n_frames != record["frames"] or pol.frame_rate_hz != record["frame_rate_hz"]:
+        raise ConfigError(f"{telemetry} has {pol.n_frames} frames at {pol.frame_rate_hz:g} Hz, and the sky was measured "
+                          f"on {record['frames']} at {record['frame_rate_hz']:g} Hz: give the telemetry pwfc sky read.")
+    return pol
+
+
+def _winds(layers: list[dict]) -> list[np.ndarray]:
+    """(vx, vy) m/s of each layer (``speed_mps``, ``direction_deg``)."""
+    return [lay["speed_mps"] * np.array([np.cos(np.radians(lay["direction_deg"])),
+                                         np.sin(np.radians(lay["direction_deg"]))]) for lay in layers]
+
+
+def _rounds(system, measured: dict, shares: list[float], seed: int, probe_rate_hz: float, seconds: float, original,
+            outer_scale_m: float) -> list[dict]:
+    """Each round: the layers given to the runs (the measured ones, and those a search added),
+    their shares as measured on the telemetry, each run's reading, and the search against the
+    runs (None where there is no telemetry, or in the last round ``MAX_ROUNDS`` allows)."""
+    from pipelines.missed_layers import find_missed_layers, residual_of
+
+    layers, rounds = [dict(lay) for lay in measured.get("layers", [])], []
+    residual = residual_of(original, outer_scale_m) if original is not None else None
+    for k in range(MAX_ROUNDS):
+        winds = _winds(layers)
+        search = residual is not None and k < MAX_ROUNDS - 1
+        readings, runs = _calibration_runs(system, {**measured, "layers": layers}, seed, probe_rate_hz, seconds,
+                                           winds, outer_scale_m, search)
+        rounds.append({"layers": layers, "measured_shares": shares, "runs": readings, "search": None})
+        if not search:
+            break
+        missed = find_missed_layers(residual, runs, winds, seed=seed)
+        rounds[-1]["search"] = {"threshold": missed.threshold, "best_remaining": missed.best_remaining,
+                                "layers": missed.layers}
+        if not missed.layers:
+            break
+        fitted = residual.shares(winds + [np.array([x["vx_mps"], x["vy_mps"]]) for x in missed.layers])
+        shares = (fitted / (fitted.sum() or 1.0)).tolist()
+        layers = [{**lay, "cn2_fraction": round(x, 4)} for lay, x in zip(layers, shares)] + [
+            {"cn2_fraction": round(x, 4), "speed_mps": round(lay["speed_mps"], 2),
+             "direction_deg": round(lay["direction_deg"], 1)} for lay, x in zip(missed.layers, shares[len(layers):])]
+    return rounds
+
+
+def _calibration_runs(system, atmosphere: dict, seed: int, probe_rate_hz: float, seconds: float, winds,
+                      outer_scale_m: float, search: bool) -> tuple[dict, list]:
+    """The frozen run and the probe of ``atmosphere``: each one's reading with ``winds`` given
+    (:func:`pipelines.sky_estimate.given_layers`), and, with ``search``, its
+    :class:`pipelines.missed_layers.Residual`."""
+    from pipelines.missed_layers import residual_of
+    from pipelines.pol_input import read_pol
+    from pipelines.sky_estimate import given_layers
+
+    from .api import simulate
+
+    configs = {"frozen": copy_config(system, atmosphere, seed, frozen_fraction=1.0),
+               "probe": copy_config(system, atmosphere, seed, boiling_time_s=1.0 / probe_rate_hz)}
+    readings, residuals = {}, []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, cfg in configs.items():
+            simulate(cfg, seconds, slopes=True).write_aot(Path(tmp) / f"{name}.fits")
+            pol = read_pol(Path(tmp) / f"{name}.fits", min_frames=4 * 2048)
+            readings[name] = given_layers(pol, winds, outer_scale_m)
+            if search:
+                residuals.append(residual_of(pol, outer_scale_m))
+    return readings, residuals
 
 
 def _boiling(measured: tuple[float, float], readings: dict, probe_rate_hz: float) -> dict:

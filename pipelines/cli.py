@@ -43,9 +43,15 @@ def _add_sky(subparsers) -> None:
 
 
 def add_pol_input_arguments(p) -> None:
-    """The options of a plain POL array (``pipelines.pol_input.read_pol``): ``pwfc predict``, ``pwfc sky``."""
+    """The telemetry and the options of a plain POL array (``pipelines.pol_input.read_pol``):
+    ``pwfc predict``, ``pwfc sky``."""
     p.add_argument("telemetry", help="AOT FITS file, pwfc telemetry.fits, or a POL array (FITS or .npy, frames x "
                                      "actuators)")
+    add_plain_pol_options(p)
+
+
+def add_plain_pol_options(p) -> None:
+    """The options of a plain POL array: ``pwfc sky-loop --telemetry`` has them too."""
     p.add_argument("--frame-rate-hz", type=float, default=None, help="frame rate of a plain POL array (Hz)")
     p.add_argument("--actuators", default=None, metavar="FILE",
                    help="actuator layout of a plain POL array: (actuators, 2) grid indices or a square 0/1 map "

@@ -182,26 +182,47 @@ class ScorePlan:
         return out
 
 
-def _null_scores(segments_excess: np.ndarray, mode_power: np.ndarray, plan: ScorePlan, half_widths: np.ndarray,
-                 rng: np.random.Generator) -> tuple[float, np.ndarray]:
-    """(threshold, noise scale of each candidate's score): ``NULL_DRAWS`` copies of the excess,
-    each segment's sign flipped at random (half of them), scored at every candidate of ``plan``;
-    the scale is the copies' sd at each half-width, the threshold the highest score in those
-    units that a copy reaches, scaled for the segments' overlap (``OVERLAP_CORRELATION``)."""
-    n_seg = segments_excess.shape[0]
-    draws = []
-    for _ in range(NULL_DRAWS):
-        signs = np.where(rng.permutation(n_seg) < n_seg // 2, 1.0, -1.0)
-        if n_seg % 2:
-            signs[rng.integers(n_seg)] = 0.0  # an odd count: one segment left out, the rest balanced
-        flipped = np.tensordot(signs, segments_excess, axes=1) / n_seg
-        draws.append(plan(flipped / mode_power))
-    draws = np.array(draws)
+def flip_signs(n_segments: int, rng: np.random.Generator) -> np.ndarray:
+    """A sign per segment, +1 for half of them and -1 for the other half (an odd count: one
+    segment left out, 0, the rest balanced)."""
+    signs = np.where(rng.permutation(n_segments) < n_segments // 2, 1.0, -1.0)
+    if n_segments % 2:
+        signs[rng.integers(n_segments)] = 0.0
+    return signs
+
+
+def noise_threshold(draws: np.ndarray, half_widths: np.ndarray, n_segments: int) -> tuple[float, np.ndarray]:
+    """(threshold, noise scale of each candidate's score) from null copies' scores ``draws``
+    (copies, candidates): the scale is the copies' sd at each half-width, the threshold the
+    highest score in those units that a copy reaches, scaled for the segments' overlap
+    (``OVERLAP_CORRELATION``)."""
     scale = np.empty(len(half_widths))
     for half in np.unique(half_widths):
         scale[half_widths == half] = np.std(draws[:, half_widths == half])
     best = float(np.max(draws / scale))
-    return best * np.sqrt(1 + 2 * OVERLAP_CORRELATION * (n_seg - 1) / n_seg), scale
+    return best * np.sqrt(1 + 2 * OVERLAP_CORRELATION * (n_segments - 1) / n_segments), scale
+
+
+def _null_scores(segments_excess: np.ndarray, mode_power: np.ndarray, plan: ScorePlan, half_widths: np.ndarray,
+                 rng: np.random.Generator) -> tuple[float, np.ndarray]:
+    """(threshold, noise scale of each candidate's score) of :func:`noise_threshold` over
+    ``NULL_DRAWS`` copies of the excess, each segment's sign flipped at random (half of them),
+    scored at every candidate of ``plan``."""
+    n_seg = segments_excess.shape[0]
+    draws = []
+    for _ in range(NULL_DRAWS):
+        flipped = np.tensordot(flip_signs(n_seg, rng), segments_excess, axes=1) / n_seg
+        draws.append(plan(flipped / mode_power))
+    return noise_threshold(np.array(draws), half_widths, n_seg)
+
+
+def candidate_velocities(max_speed_mps: float, speed_step_mps: float) -> tuple[np.ndarray, np.ndarray]:
+    """(vx, vy) m/s of the searched winds: a square grid of ``speed_step_mps``, kept within a disc
+    of ``max_speed_mps`` (not the square's corners)."""
+    grid = np.arange(-max_speed_mps, max_speed_mps + 0.5 * speed_step_mps, speed_step_mps)
+    vx, vy = (a.ravel() for a in np.meshgrid(grid, grid))
+    within = np.hypot(vx, vy) <= max_speed_mps + 1e-9
+    return vx[within], vy[within]
 
 
 def find_frozen_flow(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: int, pitch_m: float,
@@ -217,10 +238,7 @@ def find_frozen_flow(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across:
         raise PipelineInputError("the POL telemetry does not vary in time: no frozen flow can be found in it.")
     segments_excess = mirror_excess(segments)
     excess = segments_excess.mean(axis=0)
-    grid = np.arange(-max_speed_mps, max_speed_mps + 0.5 * speed_step_mps, speed_step_mps)
-    vx, vy = (a.ravel() for a in np.meshgrid(grid, grid))
-    within = np.hypot(vx, vy) <= max_speed_mps + 1e-9  # a disc of speeds, not the square's corners
-    vx, vy = vx[within], vy[within]
+    vx, vy = candidate_velocities(max_speed_mps, speed_step_mps)
     n_bins, width_m = psd.shape[0], actuators_across * pitch_m
     half_widths = score_half_widths(vx, vy, f_step, width_m)
     plan = ScorePlan(n_bins, f_step, kx, ky, vx, vy, half_widths)

@@ -167,7 +167,8 @@ def unexplained(columns, data) -> float:
     return float(np.sum((y - a @ coef) ** 2) / np.sum(y ** 2))
 
 
-def refine_winds(model: LayerModel, correlations: np.ndarray, lags_s, velocities, sweeps: int = 2) -> list:
+def refine_winds(model: LayerModel, correlations: np.ndarray, lags_s, velocities, sweeps: int = 2,
+                 movable_from: int = 0) -> list:
     """The velocities (m/s) that best explain the modes' correlations (lags, modes) at ``lags_s``
     as a sum of frozen layers (each moved in turn, by Nelder-Mead from where it was found). The
     wind-peak search finds a layer 0.3-3.5 m/s off (the ground layer too slow): the taper mixes the
@@ -180,7 +181,7 @@ def refine_winds(model: LayerModel, correlations: np.ndarray, lags_s, velocities
     vs = list(found)
     columns = [model.correlation(v, lags_s) for v in vs]
     for _ in range(sweeps):
-        for j in range(len(vs)):
+        for j in range(movable_from, len(vs)):
             def cost(v):
                 return unexplained(columns[:j] + [model.correlation(v, lags_s)] + columns[j + 1:], correlations)
 

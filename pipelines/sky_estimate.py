@@ -161,12 +161,13 @@ def sky_series(pol) -> tuple[np.ndarray, np.ndarray]:
 
 def given_layers(telemetry, winds_mps, outer_scale_m: float = 20.0) -> dict:
     """What :func:`estimate_sky` reads from ``telemetry`` (an AOT file or pwfc's
-    ``telemetry.fits``) when the layers' winds are given (m/s, (vx, vy) each), no search run:
-    ``boiling_rate_hz`` and ``boiling_rate_sd_hz``, the layers' ``cn2_fractions`` (normalised over
-    them) and ``r0_m`` (None without a modal basis). ``pwfc sky-loop`` reads its calibration runs so."""
-    from .pol_input import read_pol
+    ``telemetry.fits``, or a :class:`pipelines.pol_input.PolTelemetry` read) when the layers'
+    winds are given (m/s, (vx, vy) each), no search run: ``boiling_rate_hz`` and
+    ``boiling_rate_sd_hz``, the layers' ``cn2_fractions`` (normalised over them) and ``r0_m``
+    (None without a modal basis). ``pwfc sky-loop`` reads its calibration runs so."""
+    from .pol_input import PolTelemetry, read_pol
 
-    pol = read_pol(telemetry, min_frames=4 * 2048)
+    pol = telemetry if isinstance(telemetry, PolTelemetry) else read_pol(telemetry, min_frames=4 * 2048)
     series, ij = sky_series(pol)
     model = LayerModel(ij, pol.actuators_across, pol.pitch_m, outer_scale_m)
     coefficients = mode_coefficients(series, ij, pol.actuators_across, pol.pitch_m)

@@ -43,7 +43,8 @@ def pytest_configure(config):
 #: modules whose tests read the same session data, run on one worker: the tiny datasets
 #: (:func:`tiny_dataset`), the skies sampled and searched once (test_frozen_flow)
 SHARED_DATA = {"test_observe": "tiny_datasets", "test_regression": "tiny_datasets",
-               "test_frozen_flow": "skies", "test_layer_model": "skies", "test_boiling": "skies"}
+               "test_frozen_flow": "skies", "test_layer_model": "skies", "test_boiling": "skies",
+               "test_missed_layers": "skies"}
 
 
 #: seconds of the default suite's largest groups on the 2-core development machine (two xdist

@@ -101,6 +101,46 @@ def test_the_runs_own_readings_are_given_back(tmp_path, tiny_system):
     assert atmosphere["r0_m"] == again["r0_m"]["corrected"]
 
 
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """The tiny system's telemetry (an AOT file) of a sky of LAYERS exactly, boiling over 1 s, 8.4 s."""
+    import e2e
+    from e2e.config import config_from_dict
+
+    path = tmp_path_factory.mktemp("recorded") / "run.fits"
+    cfg = config_from_dict(tiny_dict(controller={"ho_gain": 1.0}, atmosphere={"profile": "custom", "layers": LAYERS}))
+    e2e.simulate(cfg, 8.4, slopes=True).write_aot(path)
+    return path
+
+
+def test_a_sky_of_only_the_found_layers_gains_none(tmp_path, tiny_system, recorded):
+    """The search for missed layers on the simulator's own loop: the telemetry of a sky of LAYERS,
+    given LAYERS as found, is searched against the runs (which hold them, on a seed of their own)
+    and none is added (measured: best 2.69 against a threshold of 4.95); one round, its runs the
+    result's."""
+    from e2e.sky_loop import calibrate_sky
+
+    result = calibrate_sky(sky_folder(tmp_path / "sky", 0.6), tiny_system, tmp_path / "out", telemetry=recorded)
+    assert len(result["rounds"]) == 1 and result["added_layers"] == []
+    search = result["rounds"][0]["search"]
+    assert search["best_remaining"] < search["threshold"]
+    assert result["runs"] == result["rounds"][0]["runs"]
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("frames", "give the telemetry pwfc sky read"),
+    ("seconds", "is not the telemetry's length"),
+])
+def test_a_telemetry_that_is_not_the_skys_is_one_sentence(tmp_path, tiny_system, recorded, capsys, damage, message):
+    sky = sky_folder(tmp_path / "sky", 0.5, frames=8000 if damage == "frames" else 8400)
+    args = ["sky-loop", str(sky), "--config", str(tiny_system), "--out", str(tmp_path / "out"),
+            "--telemetry", str(recorded)] + (["--seconds", "9"] if damage == "seconds" else [])
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize("damage, message", [
     ("no_record", "cannot be read as pwfc sky's record"),
     ("old_record", "has no boiling_rate_hz"),
