@@ -12,14 +12,24 @@ belongs to the sky, and neither can be read from the telemetry alone. The layers
 r0 are read through the same loop, with biases of their own (the ground layer's share 0.32 for
 0.40; docs/SCIENCE.md).
 
-So the measured sky is simulated through the system twice, ``seconds`` each, with a seed of its
-own (``SEED_OFFSET``): as pure frozen flow (its boiling reading is ``a``) and boiling at ``PROBE_FACTOR`` times
+So the measured sky is simulated through the system in rounds of two runs, ``seconds`` each,
+with a seed of its own (``SEED_OFFSET``): as pure frozen flow (its boiling reading is ``a``) and boiling at ``PROBE_FACTOR`` times
 the POL's reading (the second point of the line). Each run is read as the telemetry was, its
 winds given (:func:`pipelines.sky_estimate.given_layers`). The sky's boiling rate is then
 ``(measured - a) / b``, with a first-order 68 % interval from the three readings' jackknife sds
 (sampling only); each share, and r0, is the measured one less its bias, the runs' mean reading
 less what they were given (the bootstrap's bias correction, Efron & Tibshirani 1993, ch. 10: it
-holds where the bias changes little between the measured sky and the truth).
+holds where the bias changes little between the sky the runs are given and the truth). So the
+last round gives the runs the shares the round before corrected, nearer the truth than the
+measured ones, and the result is read from it: where the runs held a layer at twice its share
+(the 58 m/s layers the search adds, on the quickstart's sky), their frozen flow read rougher, and
+the boiling time came out 29 % long.
+
+Given the telemetry itself, the runs serve once more: they hold exactly the layers ``pwfc sky``
+found, so what their spectra show beyond those layers' modelled peaks is the model's mismatch
+through this loop, and what the telemetry shows beyond it is a layer ``pwfc sky`` missed
+(:mod:`pipelines.missed_layers`). A round that finds one is run again with it, so that its share
+and the others' are calibrated by runs that hold it (``MAX_ROUNDS``).
 """
 from __future__ import annotations
 
@@ -144,10 +154,11 @@ def corrected_shares(measured: list[float], given: list[float], read: list[list[
 
 
 MAX_ROUNDS = 3
-"""Rounds of calibration runs at most: a round whose search against the runs finds a missed layer
-is run again with it (its share and the others' calibrated by runs that hold it); the last round
-searches no more (choice: on the quickstart's sky, one layer is added in the first and none in the
-second)."""
+"""Rounds of calibration runs at most (choice): a round whose search against the runs finds a
+missed layer is run again with it, at its measured share; once a round adds none (or has no
+telemetry to search), one last round is run at the shares it corrected, and searches no more. On
+the quickstart's sky the first round adds two layers, the second none, and the third is at the
+corrected shares."""
 
 
 def calibrate_sky(sky: str | Path, config: str | Path, out: str | Path, seconds: float | None = None,
@@ -255,26 +266,38 @@ def _winds(layers: list[dict]) -> list[np.ndarray]:
 
 def _rounds(system, measured: dict, shares: list[float], seed: int, probe_rate_hz: float, seconds: float, original,
             outer_scale_m: float) -> list[dict]:
-    """Each round: the layers given to the runs (the measured ones, and those a search added),
-    their shares as measured on the telemetry, each run's reading, and the search against the
-    runs (None where there is no telemetry, or in the last round ``MAX_ROUNDS`` allows)."""
+    """Each round: the layers given to the runs, their shares as measured on the telemetry, each
+    run's reading, and the search against the runs (None where there is none). The first rounds
+    give the runs the layers as measured (and those a search added: ``pwfc sky`` found them, or
+    the search did); the last gives them the shares the round before corrected, so that the
+    biases, and the boiling line, are read on a sky near the truth (the iterated bootstrap: a
+    bias that changes with the shares is removed where it is read). ``MAX_ROUNDS`` in all; where
+    the search still adds a layer in the round before the last, the last holds it as measured."""
     from pipelines.missed_layers import find_missed_layers, residual_of
 
     layers, rounds = [dict(lay) for lay in measured.get("layers", [])], []
     residual = residual_of(original, outer_scale_m) if original is not None else None
+    at_corrected = False
     for k in range(MAX_ROUNDS):
         winds = _winds(layers)
-        search = residual is not None and k < MAX_ROUNDS - 1
+        last = at_corrected or k == MAX_ROUNDS - 1
+        search = residual is not None and not last
         readings, runs = _calibration_runs(system, {**measured, "layers": layers}, seed, probe_rate_hz, seconds,
                                            winds, outer_scale_m, search)
-        rounds.append({"layers": layers, "measured_shares": shares, "runs": readings, "search": None})
-        if not search:
+        rounds.append({"layers": layers, "measured_shares": shares, "runs": readings, "search": None,
+                       "at_corrected_shares": at_corrected})
+        if last:
             break
-        missed = find_missed_layers(residual, runs, winds, seed=seed)
-        rounds[-1]["search"] = {"threshold": missed.threshold, "best_remaining": missed.best_remaining,
-                                "layers": missed.layers}
-        if not missed.layers:
-            break
+        missed = find_missed_layers(residual, runs, winds, seed=seed) if search else None
+        if missed is not None:
+            rounds[-1]["search"] = {"threshold": missed.threshold, "best_remaining": missed.best_remaining,
+                                    "layers": missed.layers}
+        if missed is None or not missed.layers:  # the layers are complete: once more at the corrected shares
+            given = [lay["cn2_fraction"] for lay in layers]
+            corrected = corrected_shares(shares, given, [r["cn2_fractions"] for r in readings.values()])
+            layers = [{**lay, "cn2_fraction": round(x, 4)} for lay, x in zip(layers, corrected)]
+            at_corrected = True
+            continue
         fitted = residual.shares(winds + [np.array([x["vx_mps"], x["vy_mps"]]) for x in missed.layers])
         shares = (fitted / (fitted.sum() or 1.0)).tolist()
         layers = [{**lay, "cn2_fraction": round(x, 4)} for lay, x in zip(layers, shares)] + [

@@ -152,7 +152,8 @@ def find_missed_layers(original: Residual, runs: list[Residual], winds_mps, max_
         winds.append(np.asarray(v, dtype=float))
         out.layers.append({"vx_mps": float(v[0]), "vy_mps": float(v[1]), "speed_mps": float(np.hypot(*v)),
                            "direction_deg": float(np.degrees(np.arctan2(v[1], v[0])) % 360),
-                           "score": float(scores[best]), "threshold": threshold, "searched_speed_mps": float(np.hypot(vx[best], vy[best])),
+                           "score": float(scores[best]), "threshold": threshold,
+                           "searched_speed_mps": float(np.hypot(vx[best], vy[best])),
                            "searched_direction_deg": float(np.degrees(np.arctan2(vy[best], vx[best])) % 360)})
     return out
 

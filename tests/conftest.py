@@ -50,8 +50,8 @@ SHARED_DATA = {"test_observe": "tiny_datasets", "test_regression": "tiny_dataset
 #: seconds of the default suite's largest groups on the 2-core development machine (two xdist
 #: workers, 2026-12-23): the longest are handed out first (pyproject's ``--no-loadscope-reorder``),
 #: so that no worker is left with one at the end. A stale figure costs only balance.
-GROUP_SECONDS = {"skies": 100, "tiny_datasets": 82, "test_folder_safety": 48, "test_uncertainty": 47,
-                 "test_sky_loop": 40, "test_loop": 34, "test_pipelines_contrast": 33, "test_halo": 31,
+GROUP_SECONDS = {"skies": 160, "test_sky_loop": 150, "tiny_datasets": 82, "test_folder_safety": 48,
+                 "test_uncertainty": 47, "test_loop": 34, "test_pipelines_contrast": 33, "test_halo": 31,
                  "test_predictive": 26, "test_calibration": 24, "test_pipelines_cli": 17, "test_api": 15,
                  "test_stability": 14, "test_campaign": 14, "test_sky_estimate": 12}
 

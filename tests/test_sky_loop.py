@@ -74,16 +74,23 @@ def test_the_runs_own_readings_are_given_back(tmp_path, tiny_system):
     and must be given back as 1.2/s: the loop's line is straight (measured: slope 0.425 at
     1.2/s, 0.422 at 0.96/s; 1.208/s given back, its sd 0.12/s). A sky whose shares read what the
     runs read back is given the runs' own shares, and its atmosphere.toml holds them."""
-    from e2e.sky_loop import calibrate_sky, system_config
+    from e2e.sky_loop import calibrate_sky, corrected_shares, system_config
 
     first = calibrate_sky(sky_folder(tmp_path / "sky", 0.6), tiny_system, tmp_path / "out")
     assert first["seed"] == system_config(tiny_system).seed + 1  # a sky of its own, not the telemetry's
     assert first["probe_boiling_rate_hz"] == pytest.approx(1.2)
     assert first["slope"] > 0
     probe = first["runs"]["probe"]
-    read = [sum(r["cn2_fractions"][j] for r in first["runs"].values()) / 2 for j in range(2)]
+    read = [sum(r["cn2_fractions"][j] for r in first["rounds"][0]["runs"].values()) / 2 for j in range(2)]  # given 0.6, 0.4
     again = calibrate_sky(sky_folder(tmp_path / "sky2", probe["boiling_rate_hz"], read), tiny_system, tmp_path / "out2")
-    assert again["runs"]["frozen"] == first["runs"]["frozen"]  # the same seed: the same frozen run
+    # the same seed and the same given sky: the same frozen run in the first round
+    assert again["rounds"][0]["runs"]["frozen"] == first["rounds"][0]["runs"]["frozen"]
+    # the last round is given the shares the first corrected, and the result is read from it
+    assert [r["at_corrected_shares"] for r in first["rounds"]] == [False, True]
+    assert [lay["cn2_fraction"] for lay in first["rounds"][1]["layers"]] == pytest.approx(
+        corrected_shares([0.6, 0.4], [0.6, 0.4], [r["cn2_fractions"] for r in first["rounds"][0]["runs"].values()]),
+        abs=1e-4)
+    assert first["runs"] == first["rounds"][1]["runs"]
     assert again["boiling_rate_hz"] == pytest.approx(1.2, abs=2 * again["boiling_rate_sd_hz"])
     # its probe boils at 0.96/s, not 1.2/s, and reads the shares 0.005 apart: given back within
     # 0.01 (measured 0.6025, 0.3975)
@@ -116,15 +123,16 @@ def recorded(tmp_path_factory):
 def test_a_sky_of_only_the_found_layers_gains_none(tmp_path, tiny_system, recorded):
     """The search for missed layers on the simulator's own loop: the telemetry of a sky of LAYERS,
     given LAYERS as found, is searched against the runs (which hold them, on a seed of their own)
-    and none is added (measured: best 2.69 against a threshold of 4.95); one round, its runs the
-    result's."""
+    and none is added (measured: best 2.69 against a threshold of 4.95); then one round at the
+    shares it corrected, whose runs are the result's."""
     from e2e.sky_loop import calibrate_sky
 
     result = calibrate_sky(sky_folder(tmp_path / "sky", 0.6), tiny_system, tmp_path / "out", telemetry=recorded)
-    assert len(result["rounds"]) == 1 and result["added_layers"] == []
+    assert len(result["rounds"]) == 2 and result["added_layers"] == []
     search = result["rounds"][0]["search"]
     assert search["best_remaining"] < search["threshold"]
-    assert result["runs"] == result["rounds"][0]["runs"]
+    assert result["rounds"][1]["search"] is None and result["rounds"][1]["at_corrected_shares"]
+    assert result["runs"] == result["rounds"][1]["runs"]
 
 
 @pytest.mark.parametrize("damage, message", [
