@@ -4,7 +4,8 @@ and its gains on simulated skies beside the closed loop's. Prints ONE JSON objec
     python bench/offline_predict.py timing [--frames 60000] [--repeats 3]
     python bench/offline_predict.py skies [--seconds 35] [--out DIR]
     python bench/offline_predict.py layers [--seconds 12]
-    python bench/offline_predict.py resim [--seconds 35] [--keep DIR] [--runs NAME ...]
+    python bench/offline_predict.py resim [--seconds 35] [--keep DIR] [--runs NAME ...] [--boiling-time-s S]
+        [--no-search]   (results: offline_predict_resim.json; with --boiling-time-s 0.3, _resim_03.json)
     python bench/offline_predict.py seeds [--seconds 35] [--seeds 3]
 
 ``timing``: a POL array of ``--frames`` frames x the 349 Keck actuators (two frozen-flow layers

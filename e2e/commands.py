@@ -234,7 +234,7 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_predict)
 
     p = sub.add_parser("sky-loop", help="the sky pwfc sky measured (boiling time, Cn2 shares, r0), calibrated through "
-                                        "the loop that recorded the telemetry (two simulations of the measured sky)")
+                                        "the loop that recorded the telemetry (rounds of two simulations of the measured sky)")
     p.add_argument("sky", help="a folder pwfc sky wrote (sky.json, atmosphere.toml)")
     p.add_argument("--config", required=True, help="TOML config of the system that recorded the telemetry")
     p.add_argument("--out", required=True, help="output folder: new, empty, or (with --overwrite) its own")
