@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipelines.frozen_flow import find_frozen_flow
+from pipelines.frozen_flow import SEGMENT_FRAMES, find_frozen_flow
 
 from .control.pol import RingBuffer
 
@@ -20,9 +20,6 @@ TELEMETRY_FRAMES = 16384
 """POL frames analysed: the latest of the training stretch (16.4 s at 1 kHz; Poyneer et al.'s
 wind vectors hold to 0.5 m/s over 10 s, docs/SOURCES.md)."""
 
-SEGMENT_FRAMES = 2048
-"""Welch segment (frames): 0.49 Hz at 1 kHz, 0.9 m/s at the DM's cutoff, 15 half-overlapping
-segments in ``TELEMETRY_FRAMES``."""
 
 
 class PolRecorder:

@@ -48,6 +48,10 @@ from scipy import signal
 
 from .errors import PipelineInputError
 
+SEGMENT_FRAMES = 2048
+"""Welch segment (frames): 0.49 Hz at 1 kHz, 0.9 m/s at the DM's cutoff; 15 half-overlapping
+segments in 16.4 s (``e2e.frozen_share``'s record), 33 in 35 s."""
+
 PEAK_HALF_WIDTH = 3
 """Bins either side of -k.v in a candidate's score: the Hann window's main lobe (2 bins) and the
 spread of a mode over its neighbours on the finite actuator grid."""
@@ -226,7 +230,7 @@ def candidate_velocities(max_speed_mps: float, speed_step_mps: float) -> tuple[n
 
 
 def find_frozen_flow(pol: np.ndarray, actuator_ij: np.ndarray, actuators_across: int, pitch_m: float,
-                     frame_rate_hz: float, segment_frames: int = 2048, max_speed_mps: float = 80.0,
+                     frame_rate_hz: float, segment_frames: int = SEGMENT_FRAMES, max_speed_mps: float = 80.0,
                      speed_step_mps: float = 1.0, max_layers: int = 7, seed: int = 0) -> FrozenFlow:
     """Frozen-flow layers and the frozen share of ``pol`` (frames x actuators; module docstring).
     ``seed`` draws the sign flips of the detection threshold."""

@@ -44,14 +44,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import PipelineInputError
-from .frozen_flow import (NULL_DRAWS, ScorePlan, candidate_velocities, flip_signs, mirror_excess, mode_segments,
+from .frozen_flow import (NULL_DRAWS, SEGMENT_FRAMES, ScorePlan, candidate_velocities, flip_signs, mirror_excess, mode_segments,
                           noise_threshold, score_half_widths)
 from .layer_model import (FRACTION_LAGS_S, REFINE_LAGS_S, LayerModel, lags_in_frames, layer_shares, mode_coefficients,
                           mode_correlations, refine_winds)
-
-SEGMENT_FRAMES = 2048
-"""Welch's segments, as :func:`pipelines.frozen_flow.find_frozen_flow`'s default (``pwfc sky``)."""
-
 
 class Residual:
     """What the search needs of one telemetry set (POL frames x actuators, on its grid): the
@@ -106,9 +102,6 @@ def residual_of(pol, outer_scale_m: float) -> Residual:
     the POL that ``pwfc sky`` measures (:func:`pipelines.sky_estimate.sky_series`)."""
     from .sky_estimate import sky_series
 
-    if pol.decimation != 1:
-        raise PipelineInputError(f"The POL of {pol.path} keeps one frame in {pol.decimation}: the wind peaks need "
-                                 "every loop frame.")
     series, ij = sky_series(pol)
     return Residual(series, ij, pol.actuators_across, pol.pitch_m, pol.frame_rate_hz, outer_scale_m)
 

@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import PipelineInputError
-from .frozen_flow import find_frozen_flow
+from .frozen_flow import SEGMENT_FRAMES, find_frozen_flow
 from .boiling import BLOCKS, boiling_rate, k_moment
 from .layer_model import (FRACTION_LAGS_S, REFINE_LAGS_S, LayerModel, lags_in_frames, layer_shares, mode_coefficients,
                           mode_correlations, refine_winds)
@@ -123,13 +123,10 @@ def modal_r0(pol_m: np.ndarray, basis: ModalBasis, outer_scale_m: float,
     return float(np.median(r0_each[held])), r0_each
 
 
-def estimate_sky(pol, outer_scale_m: float = 20.0, segment_frames: int = 2048, seed: int = 0) -> SkyEstimate:
+def estimate_sky(pol, outer_scale_m: float = 20.0, segment_frames: int = SEGMENT_FRAMES, seed: int = 0) -> SkyEstimate:
     """The sky of ``pol`` (:class:`pipelines.pol_input.PolTelemetry`, every loop frame): layers,
     frozen share, and r0 where it carries its modal basis (module docstring)."""
     basis = pol.basis
-    if pol.decimation != 1:
-        raise PipelineInputError(f"The POL of {pol.path} keeps one frame in {pol.decimation}: the wind peaks need "
-                                 "every loop frame.")
     series, ij = sky_series(pol)
     found = find_frozen_flow(series, ij, pol.actuators_across, pol.pitch_m, pol.frame_rate_hz, segment_frames, seed=seed)
     est = SkyEstimate([], round(found.share, 4), detection_threshold=found.null_score,
@@ -153,7 +150,11 @@ def estimate_sky(pol, outer_scale_m: float = 20.0, segment_frames: int = 2048, s
 def sky_series(pol) -> tuple[np.ndarray, np.ndarray]:
     """(POL frames x actuators, their grid indices) that the sky is measured on: the unbiased POL
     where the file carries it, on the actuators the pupil lights where it says which (module
-    docstring)."""
+    docstring); a POL that keeps one loop frame in several is refused (the wind peaks, the
+    roughness and the correlations' lags need every frame)."""
+    if pol.decimation != 1:
+        raise PipelineInputError(f"The POL of {pol.path} keeps one frame in {pol.decimation}: the wind peaks need "
+                                 "every loop frame.")
     series = pol.pol_full_m if pol.pol_full_m is not None else pol.pol_m
     lit = pol.lit if pol.lit is not None and pol.lit.sum() >= 4 else np.ones(len(pol.actuator_ij), bool)
     return series[:, lit], pol.actuator_ij[lit]
